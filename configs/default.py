@@ -1,0 +1,78 @@
+"""Default configuration: the paper's model and losses, sized to train on a 2-core CPU.
+
+Widths are smaller than ``configs/paper.py``'s (the paper gives only layer counts and the
+64-d features); the structure, the losses, their weights and the two training stages are
+the paper's. ``python train.py`` uses this file.
+"""
+
+import ml_collections
+
+
+def get_model_config() -> ml_collections.ConfigDict:
+    """The networks (jaxfuse.nets.make_model)."""
+    m = ml_collections.ConfigDict()
+    # MotionNet: seven hidden layers; the fifth (index 4) gives the motion feature Q.
+    m.motion_hidden = (64, 64, 64, 64, 32, 32, 32)
+    m.motion_feature_layer = 4
+    # MeasurementNet: four dense layers then an LSTM whose state is R.
+    m.measurement_hidden = (64, 64, 64, 64)
+    m.measurement_lstm = 32
+    m.classifier_hidden = 32
+    # FusionNet: one-layer encoder, LSTM, decoder of two hidden layers plus the output.
+    m.fusion_encoder = 64
+    m.fusion_lstm = 64
+    m.fusion_decoder = (64, 32)
+    m.motion_window = 20  # m of eq:fusion_net, fixed by the model
+    m.dropout = 0.1
+    # c of eq:inno: the innovation at which tanh starts to saturate (m, m, m/s, rad).
+    m.innovation_scale = (5.0, 5.0, 1.0, 0.2)
+    # sigmoid(-1) = 0.27: the untrained filter trusts GNSS a little, like a cautious EKF.
+    m.gain_logit_init = -1.0
+    # Fixed input divisors: typical magnitudes of each channel (schema order).
+    m.imu_scale = (3.0, 3.0, 9.81, 0.2, 0.2, 0.3)
+    m.chassis_scale = (15.0, 15.0, 15.0, 15.0, 15.0, 3.0, 1.0, 3.0, 3.0, 0.3)
+    return m
+
+
+def get_loss_config() -> ml_collections.ConfigDict:
+    """Weights of eq:loss_rel / eq:loss_abs and the validity thresholds (Section III)."""
+    loss = ml_collections.ConfigDict()
+    loss.alpha = (1e3, 1e3, 1e3, 1e5)
+    loss.beta = (1.0, 1.0, 1.0, 10.0)
+    loss.huber_delta = 1.0
+    loss.validity_thresholds = (1.0, 0.5, 0.1)  # m, m/s, rad
+    loss.relative_weight = 1.0
+    loss.validity_weight = 1.0
+    loss.absolute_weight = 1.0
+    return loss
+
+
+def get_train_config() -> ml_collections.ConfigDict:
+    """Optimiser, the two stages, logging and checkpoints (jaxfuse.training)."""
+    t = ml_collections.ConfigDict()
+    t.learning_rate = 1e-2  # the paper's initial rate
+    t.weight_decay = 1e-4
+    t.grad_clip_norm = 1.0
+    t.warmup_steps = 20
+    t.batch_size = 64
+    # Stage 1: 5 s segments; stage 2: fine-tuning on 20 s segments (paper: 3000 + 600
+    # epochs; here sized for ~20 minutes on 2 cores).
+    t.short_epochs = 6
+    t.long_epochs = 2
+    t.log_every = 5
+    t.checkpoint_every = 25
+    t.keep_checkpoints = 3
+    t.validation_segments = 32
+    return t
+
+
+def get_config() -> ml_collections.ConfigDict:
+    config = ml_collections.ConfigDict()
+    config.seed = 0
+    config.model = get_model_config()
+    config.loss = get_loss_config()
+    config.train = get_train_config()
+    from jaxfuse.sim.config import get_data_config
+
+    config.data = get_data_config("default")
+    return config

@@ -1,0 +1,27 @@
+"""A tiny configuration for tests: small widths, a few steps, a handful of segments."""
+
+from configs import default
+
+
+def get_config():
+    config = default.get_config()
+    m = config.model
+    m.motion_hidden = (16, 16, 16, 16, 8, 8, 8)
+    m.measurement_hidden = (16, 16, 16, 16)
+    m.measurement_lstm = 8
+    m.classifier_hidden = 8
+    m.fusion_encoder = 16
+    m.fusion_lstm = 16
+    m.fusion_decoder = (16, 8)
+    t = config.train
+    t.batch_size = 4
+    t.short_epochs = 1
+    t.long_epochs = 1
+    t.warmup_steps = 1
+    t.log_every = 1
+    t.checkpoint_every = 2
+    t.validation_segments = 4
+    from jaxfuse.sim.config import get_data_config
+
+    config.data = get_data_config("tiny")
+    return config

@@ -1,0 +1,231 @@
+"""The learned filter's recurrence: R predictions then one update, scanned over cycles.
+
+One cycle (Fig. 3 of the paper):
+
+1. MotionNet runs on each of the cycle's R frames (``jax.vmap``), giving the control
+   corrections delta u and the motion features Q; u_hat = u + delta u (``eq:apply_res``).
+2. The R motion steps (``eq:pred_ctra``) chain from the carried state
+   (:func:`jaxfuse.physics.rollout`).
+3. MeasurementNet and the classifier read the epoch; FusionNet reads R_n, the last m
+   motion features (a window carried across cycles, so any R works, also R < m), the
+   normalised innovation and its hidden state, and the gated update gives X_upd.
+
+The outer recurrence is one ``lax.scan`` over cycles. R is static per compiled function
+(from shapes), so a model trained at 5 Hz (R = 20) runs unchanged at 2.5 Hz (R = 40) and
+1 Hz (R = 100).
+
+Epochs with no GNSS message: the update is skipped (X_upd = X_pred) and *both* LSTMs hold
+their state, as if the epoch never happened; the motion window still advances, since
+the motion did happen. A component of z that is NaN is unobserved: its innovation is zero,
+so its gated correction is zero. Missing values are replaced before any arithmetic, so no
+NaN reaches a value or a gradient.
+
+Typical use::
+
+    model = nets.make_model(config.model)
+    params = init_params(model, jax.random.key(0))
+    carry = init_carry(model, initial_state)
+    carry, outputs = jax.jit(run, static_argnums=0)(model, params, carry, cycles)
+
+``run`` is for one vehicle; ``jax.vmap`` it over vehicles (``in_axes=(None, None, 0, 0)``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from jaxfuse import physics, schema
+from jaxfuse.nets import FusionModel, LstmCarry
+
+
+class FilterCarry(NamedTuple):
+    """What the filter carries from one cycle to the next (one vehicle).
+
+    Attributes:
+      state: ``[4]`` the last updated state [x, y, v, psi].
+      motion_window: ``[m, F]`` the last m motion features, oldest first.
+      measurement_lstm: MeasurementNet's LSTM (c, h), each ``[Dm]``.
+      fusion_lstm: FusionNet's LSTM (c, h), each ``[Df]``.
+    """
+
+    state: chex.Array
+    motion_window: chex.Array
+    measurement_lstm: LstmCarry
+    fusion_lstm: LstmCarry
+
+
+class FilterOutputs(NamedTuple):
+    """Per-cycle outputs; with a leading ``[N]`` axis from :func:`run`.
+
+    Attributes:
+      predicted: ``[R, 4]`` state after each prediction step.
+      updated: ``[4]`` state after the update (= predicted[-1] without a message).
+      validity_logits: ``[3]`` MeasurementClassifier logits (position, speed, heading).
+      gain: ``[4]`` w = sigmoid(o), zero where the epoch was skipped.
+    """
+
+    predicted: chex.Array
+    updated: chex.Array
+    validity_logits: chex.Array
+    gain: chex.Array
+
+
+class CycleInputs(NamedTuple):
+    """One cycle of :class:`jaxfuse.schema.Cycles`: frames ``[R, ...]``, one epoch."""
+
+    frames: schema.SensorFrames
+    gnss: schema.GnssEpochs
+
+
+def init_params(model: FusionModel, rng: chex.PRNGKey) -> chex.ArrayTree:
+    """Initialise the networks' parameters."""
+    gnss = schema.GnssEpochs(
+        z=jnp.zeros(4),
+        std=jnp.ones(4),
+        num_satellites=jnp.zeros(()),
+        dop=jnp.ones(()),
+        solution_type=jnp.zeros((), jnp.int32),
+        available=jnp.ones((), bool),
+    )
+    return model.init(rng, jnp.zeros(schema.IMU_DIM), jnp.zeros(schema.CHASSIS_DIM), gnss)
+
+
+def init_carry(model: FusionModel, initial_state: chex.Array) -> FilterCarry:
+    """The carry of a filter starting at ``initial_state`` ``[..., 4]`` (zeros elsewhere)."""
+    batch = initial_state.shape[:-1]
+    return FilterCarry(
+        state=jnp.asarray(initial_state, jnp.float32),
+        motion_window=jnp.zeros((*batch, model.motion_window, model.motion_feature_dim)),
+        measurement_lstm=model.initial_lstm_carry(model.measurement_lstm, batch),
+        fusion_lstm=model.initial_lstm_carry(model.fusion_lstm, batch),
+    )
+
+
+def cycle(
+    model: FusionModel,
+    params: chex.ArrayTree,
+    carry: FilterCarry,
+    inputs: CycleInputs,
+    dropout_rng: chex.PRNGKey | None = None,
+) -> tuple[FilterCarry, FilterOutputs]:
+    """One filter cycle for one vehicle.
+
+    Args:
+      model: the networks (static).
+      params: their parameters.
+      carry: :class:`FilterCarry`.
+      inputs: frames ``[R, ...]`` and one epoch.
+      dropout_rng: a key for training (dropout on), or None for evaluation.
+
+    Returns:
+      (the next carry, :class:`FilterOutputs` of this cycle).
+    """
+    deterministic = dropout_rng is None
+    frames, gnss = inputs.frames, inputs.gnss
+    num_steps = frames.dt.shape[-1]
+
+    if deterministic:
+        motion = jax.vmap(lambda imu, ch: model.apply(params, imu, ch, method="motion"))
+        delta_u, q = motion(frames.imu, frames.chassis)
+    else:
+        keys = jax.random.split(jax.random.fold_in(dropout_rng, 0), num_steps)
+        motion = jax.vmap(
+            lambda imu, ch, key: model.apply(
+                params, imu, ch, False, method="motion", rngs={"dropout": key}
+            )
+        )
+        delta_u, q = motion(frames.imu, frames.chassis, keys)
+
+    u_hat = schema.control_from_frames(frames) + delta_u  # eq:apply_res
+    predicted = physics.rollout(carry.state, u_hat, frames.dt)
+    x_pred = predicted[-1]
+    window = jnp.concatenate([carry.motion_window, q], axis=0)[-model.motion_window :]
+
+    available = gnss.available
+    observed = available & jnp.isfinite(gnss.z)
+    z = jnp.where(observed, gnss.z, x_pred)  # unobserved components: zero innovation
+    r = physics.innovation(z, x_pred)
+    c = jnp.asarray(model.innovation_scale, jnp.float32)
+    r_tilde = physics.normalize_innovation(r, c)
+
+    meas_rngs = None if deterministic else {"dropout": jax.random.fold_in(dropout_rng, 1)}
+    fuse_rngs = None if deterministic else {"dropout": jax.random.fold_in(dropout_rng, 2)}
+    meas_lstm, feature, logits = model.apply(
+        params,
+        carry.measurement_lstm,
+        frames.imu[-1],
+        frames.chassis[-1],
+        gnss,
+        deterministic,
+        method="measure",
+        rngs=meas_rngs,
+    )
+    fusion_lstm, o = model.apply(
+        params,
+        carry.fusion_lstm,
+        feature,
+        window,
+        r_tilde,
+        deterministic,
+        method="fuse",
+        rngs=fuse_rngs,
+    )
+    x_upd = jnp.where(available, physics.gated_update(x_pred, o, r), x_pred)
+
+    def hold(new, old):
+        return jax.tree.map(lambda n, o_: jnp.where(available, n, o_), new, old)
+
+    next_carry = FilterCarry(
+        state=x_upd,
+        motion_window=window,
+        measurement_lstm=hold(meas_lstm, carry.measurement_lstm),
+        fusion_lstm=hold(fusion_lstm, carry.fusion_lstm),
+    )
+    gain = jnp.where(available, jax.nn.sigmoid(o), 0.0)
+    return next_carry, FilterOutputs(predicted, x_upd, logits, gain)
+
+
+def run(
+    model: FusionModel,
+    params: chex.ArrayTree,
+    carry: FilterCarry,
+    cycles: schema.Cycles,
+    dropout_rng: chex.PRNGKey | None = None,
+) -> tuple[FilterCarry, FilterOutputs]:
+    """The filter over N cycles of one vehicle, as one ``lax.scan``.
+
+    Args:
+      model: the networks (static under jit).
+      params: their parameters.
+      carry: the starting :class:`FilterCarry` (see :func:`init_carry`).
+      cycles: :class:`jaxfuse.schema.Cycles` with frames ``[N, R, ...]`` and epochs ``[N]``.
+      dropout_rng: a key for training (dropout on), or None for evaluation.
+
+    Returns:
+      (the final carry, :class:`FilterOutputs` with a leading ``[N]`` axis).
+    """
+    chex.assert_rank(cycles.frames.dt, 2)
+    chex.assert_shape(carry.state, (schema.STATE_DIM,))
+    num_cycles = cycles.frames.dt.shape[0]
+    keys = None if dropout_rng is None else jax.random.split(dropout_rng, num_cycles)
+
+    def body(carry, xs):
+        inputs, key = xs
+        return cycle(model, params, carry, inputs, key)
+
+    return jax.lax.scan(body, carry, (CycleInputs(cycles.frames, cycles.gnss), keys))
+
+
+def make_step(model: FusionModel):
+    """A jitted ``step(params, carry, cycle_inputs) -> (carry, outputs)`` for online use:
+    one call per cycle as the data arrives (batch 1, evaluation mode)."""
+    return jax.jit(lambda params, carry, inputs: cycle(model, params, carry, inputs))
+
+
+def make_run(model: FusionModel):
+    """A jitted ``run(params, carry, cycles) -> (carry, outputs)`` (evaluation mode)."""
+    return jax.jit(lambda params, carry, cycles: run(model, params, carry, cycles))

@@ -1,0 +1,117 @@
+"""The paper's model equations as pure functions (Section III).
+
+Every function broadcasts over leading batch dimensions and is safe under ``jit``,
+``vmap`` and ``grad``. States are ``[..., 4]`` = [x, y, v, psi] (m, m, m/s, rad, see
+:mod:`jaxfuse.schema`); controls are ``[..., 3]`` = [v, a, omega] (m/s, m/s^2, rad/s).
+
+Equation labels refer to ``paper.tex``:
+
+* ``eq:pred_ctra`` -> :func:`motion_step`, and :func:`rollout` for a window of steps;
+* ``eq:loss_rel``'s pi(.,.) -> :func:`state_difference`;
+* ``eq:inno`` -> :func:`innovation` and :func:`normalize_innovation`;
+* ``eq:fuse`` -> :func:`gated_update`.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+_HEADING = 3
+
+
+def wrap_angle(angle: chex.Array) -> chex.Array:
+    """Wrap angles (rad) to [-pi, pi); any shape."""
+    return (angle + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
+
+
+def _with_wrapped_heading(state_like: chex.Array) -> chex.Array:
+    state_like = jnp.asarray(state_like)
+    return jnp.concatenate([state_like[..., :_HEADING], wrap_angle(state_like[..., _HEADING:])], -1)
+
+
+def motion_step(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
+    """One prediction step, ``eq:pred_ctra``: X_k = X_{k-1} + A(psi_{k-1}) u dt.
+
+    A = [[cos psi, 0, 0], [sin psi, 0, 0], [0, 1, 0], [0, 0, 1]]: position moves with the
+    control speed u_v, the state speed integrates u_a and heading integrates u_omega.
+
+    Args:
+      state: ``[..., 4]`` X_{k-1}.
+      u: ``[..., 3]`` control [v, a, omega] of step k.
+      dt: ``[...]`` seconds.
+
+    Returns:
+      ``[..., 4]`` X_k, heading wrapped to [-pi, pi).
+    """
+    psi = state[..., _HEADING]
+    increment = jnp.stack(
+        [jnp.cos(psi) * u[..., 0], jnp.sin(psi) * u[..., 0], u[..., 1], u[..., 2]], axis=-1
+    )
+    return _with_wrapped_heading(state + increment * dt[..., None])
+
+
+def rollout(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
+    """Chain :func:`motion_step` over a window of R steps, in closed form.
+
+    Heading and speed do not depend on position, so psi_k and v_k are cumulative sums of
+    omega dt and a dt, and position is then a cumulative sum of A(psi_{k-1}) u_v dt. This
+    equals R sequential motion steps (tested) but has no sequential dependency, which
+    matters at batch 1 where each step of a scan is a separate loop iteration.
+
+    Args:
+      state: ``[..., 4]`` state before the window.
+      u: ``[..., R, 3]`` controls.
+      dt: ``[..., R]`` seconds.
+
+    Returns:
+      ``[..., R, 4]`` the state after each step, heading wrapped.
+    """
+    speed = state[..., None, 2] + jnp.cumsum(u[..., 1] * dt, axis=-1)
+    heading = state[..., None, _HEADING] + jnp.cumsum(u[..., 2] * dt, axis=-1)
+    heading_before = jnp.concatenate(
+        [state[..., None, _HEADING], heading[..., :-1]], axis=-1
+    )
+    travel = u[..., 0] * dt
+    x = state[..., None, 0] + jnp.cumsum(jnp.cos(heading_before) * travel, axis=-1)
+    y = state[..., None, 1] + jnp.cumsum(jnp.sin(heading_before) * travel, axis=-1)
+    return jnp.stack([x, y, speed, wrap_angle(heading)], axis=-1)
+
+
+def motion_jacobian(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
+    """d motion_step / d state, ``[..., 4, 4]`` (for the EKF baselines)."""
+    psi = state[..., _HEADING]
+    travel = u[..., 0] * dt
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=state.dtype), (*psi.shape, 4, 4))
+    return eye.at[..., 0, 3].set(-jnp.sin(psi) * travel).at[..., 1, 3].set(jnp.cos(psi) * travel)
+
+
+def state_difference(a: chex.Array, b: chex.Array) -> chex.Array:
+    """pi(X_a, X_b) of ``eq:loss_rel``: [x_a - x_b, y_a - y_b, v_a - v_b, phi(psi_a, psi_b)].
+
+    The paper defines phi in [0, 2 pi); we wrap to [-pi, pi) instead, because with
+    [0, 2 pi) a small negative heading error would cost about 2 pi, which no loss wants.
+
+    Args:
+      a, b: ``[..., 4]`` states.
+
+    Returns:
+      ``[..., 4]``.
+    """
+    return _with_wrapped_heading(a - b)
+
+
+def innovation(z: chex.Array, x_pred: chex.Array) -> chex.Array:
+    """r = z - H x_pred with H = I, heading part wrapped (``eq:inno``), ``[..., 4]``."""
+    return state_difference(z, x_pred)
+
+
+def normalize_innovation(r: chex.Array, c: chex.Array) -> chex.Array:
+    """tilde r = tanh(r / c), ``eq:inno``; c is ``[4]`` (or broadcastable) and > 0."""
+    return jnp.tanh(r / c)
+
+
+def gated_update(x_pred: chex.Array, o: chex.Array, r: chex.Array) -> chex.Array:
+    """X_upd = X_pred + sigmoid(o) * r with heading wrapped, ``eq:fuse``; all ``[..., 4]``."""
+    return _with_wrapped_heading(x_pred + jax.nn.sigmoid(o) * r)

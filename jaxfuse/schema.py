@@ -1,0 +1,272 @@
+"""The data schema: sensor frames, GNSS epochs, drives and filter cycles.
+
+Every array in jaxfuse is SI and float32 unless a docstring says otherwise.
+
+Frames
+------
+* Vehicle frame: x forward, y left, z up (ISO 8855).
+* World frame: local ENU in metres around a per-drive origin. Heading ``psi`` is the
+  ENU yaw, counter-clockwise from east, wrapped to [-pi, pi); so x' = v cos(psi) and
+  y' = v sin(psi). Speed ``v`` is signed: negative while reversing.
+
+Timing
+------
+Absent data
+-----------
+A quality field the receiver does not report (DOP on a u-blox fix, say) is NaN, and an
+unreported solution type is ``SolutionType.UNKNOWN`` (-1). A component of ``z`` that is not
+measured (no dual-antenna heading) is NaN: every filter treats that component as
+unobserved on that epoch (no correction of it), and the networks see a presence flag
+beside a zeroed value instead of the NaN.
+
+A drive is a sequence of ``T`` prediction steps (100 Hz nominal, but the per-step ``dt`` is
+data: the filter never assumes 10 ms) and ``N`` GNSS epochs. Epochs are aligned to the
+prediction grid: epoch ``n`` belongs to step ``(n + 1) * R - 1`` where ``R = T // N`` is the
+number of predictions per update (20 for 100 Hz / 5 Hz). A reader of asynchronous logs
+resamples onto this grid. ``initial_state`` is the truth one step before step 0, i.e. the
+state the filter starts from.
+
+The control vector
+------------------
+u = [v, a, omega] is read from the frames in exactly one place, :func:`control_from_frames`:
+v is the chassis' nominal speed, a is the chassis' forward acceleration, omega is the IMU's
+yaw rate gz.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+STATE_DIM = 4  # [x, y, v, psi]
+STATE_NAMES = ("x", "y", "v", "psi")
+CONTROL_DIM = 3  # [v, a, omega]
+
+# IMU channels, 100 Hz, vehicle frame.
+IMU_CHANNELS = ("ax", "ay", "az", "gx", "gy", "gz")  # specific force m/s^2, rate rad/s
+IMU_DIM = len(IMU_CHANNELS)
+IMU_GZ = IMU_CHANNELS.index("gz")
+
+# Chassis channels, 100 Hz: exactly the paper's list (Section III-B).
+CHASSIS_CHANNELS = (
+    "speed",  # nominal vehicle speed, m/s, negative when reversing
+    "wheel_fl",  # wheel speeds, m/s (unsigned, as tone wheels read them)
+    "wheel_fr",
+    "wheel_rl",
+    "wheel_rr",
+    "steering_wheel_angle",  # rad, positive turning left
+    "stationary",  # 0/1 flag
+    "accel_forward",  # m/s^2, vehicle x
+    "accel_lateral",  # m/s^2, vehicle y
+    "yaw_rate",  # rad/s, about vehicle z
+)
+CHASSIS_DIM = len(CHASSIS_CHANNELS)
+CHASSIS_SPEED = CHASSIS_CHANNELS.index("speed")
+CHASSIS_WHEELS = slice(1, 5)
+CHASSIS_STEERING = CHASSIS_CHANNELS.index("steering_wheel_angle")
+CHASSIS_STATIONARY = CHASSIS_CHANNELS.index("stationary")
+CHASSIS_ACCEL_FORWARD = CHASSIS_CHANNELS.index("accel_forward")
+CHASSIS_ACCEL_LATERAL = CHASSIS_CHANNELS.index("accel_lateral")
+CHASSIS_YAW_RATE = CHASSIS_CHANNELS.index("yaw_rate")
+
+
+class SolutionType(enum.IntEnum):
+    """GNSS solution type as receivers report it (u-blox / NMEA fix quality order)."""
+
+    UNKNOWN = -1
+    NONE = 0
+    SINGLE = 1
+    DGNSS = 2
+    RTK_FLOAT = 3
+    RTK_FIXED = 4
+
+
+NUM_SOLUTION_TYPES = 5  # NONE .. RTK_FIXED; UNKNOWN is encoded as no type
+
+
+class Environment(enum.IntEnum):
+    """GNSS environment label of an epoch (simulated drives; real logs use UNKNOWN)."""
+
+    UNKNOWN = -1
+    OPEN_SKY = 0
+    URBAN_CANYON = 1
+    DENSE_CANOPY = 2
+    TUNNEL = 3
+    OVERPASS = 4
+    REACQUISITION = 5
+
+
+class SensorFrames(NamedTuple):
+    """IMU and chassis samples on the prediction grid.
+
+    Attributes:
+      imu: ``[..., T, 6]`` specific force ax, ay, az (m/s^2) and angular rate gx, gy, gz
+        (rad/s), vehicle frame.
+      chassis: ``[..., T, 10]`` channels in :data:`CHASSIS_CHANNELS` order.
+      dt: ``[..., T]`` seconds since the previous step (> 0).
+    """
+
+    imu: chex.Array
+    chassis: chex.Array
+    dt: chex.Array
+
+
+class GnssEpochs(NamedTuple):
+    """GNSS receiver output at the update rate.
+
+    Attributes:
+      z: ``[..., N, 4]`` measurement [x, y, v, psi] in the world frame (m, m, m/s, rad); the
+        full state, so H = I. Any value (NaN allowed) where ``available`` is False; NaN in a
+        component that the receiver does not measure.
+      std: ``[..., N, 4]`` the receiver's reported standard deviations of z (m, m, m/s, rad),
+        NaN where not reported.
+      num_satellites: ``[..., N]`` satellites tracked (float, >= 0; NaN if not reported).
+      dop: ``[..., N]`` (horizontal) dilution of precision (dimensionless; NaN if not
+        reported).
+      solution_type: ``[..., N]`` int32, a :class:`SolutionType`.
+      available: ``[..., N]`` bool, False for epochs with no message: the filter skips them.
+    """
+
+    z: chex.Array
+    std: chex.Array
+    num_satellites: chex.Array
+    dop: chex.Array
+    solution_type: chex.Array
+    available: chex.Array
+
+
+class Drive(NamedTuple):
+    """One drive or segment: what sensors saw, and the truth.
+
+    Attributes:
+      frames: :class:`SensorFrames` with ``T`` steps.
+      gnss: :class:`GnssEpochs` with ``N`` epochs, ``T % N == 0``.
+      truth: ``[..., T, 4]`` true [x, y, v, psi] at every step.
+      initial_state: ``[..., 4]`` true state one step before step 0.
+      environment: ``[..., N]`` int32 :class:`Environment` label per epoch.
+    """
+
+    frames: SensorFrames
+    gnss: GnssEpochs
+    truth: chex.Array
+    initial_state: chex.Array
+    environment: chex.Array
+
+
+class Estimates(NamedTuple):
+    """What every method (the learned filter and each baseline) returns from ``run``.
+
+    Attributes:
+      predicted: ``[..., N, R, 4]`` state after each prediction step.
+      updated: ``[..., N, 4]`` state after each cycle's update (= the last prediction where
+        the epoch had no message).
+    """
+
+    predicted: chex.Array
+    updated: chex.Array
+
+
+class Cycles(NamedTuple):
+    """A drive cut into filter cycles of R predictions and one update (the filter's input).
+
+    Attributes:
+      frames: :class:`SensorFrames` with arrays ``[..., N, R, C]`` (dt ``[..., N, R]``).
+      gnss: :class:`GnssEpochs` with arrays ``[..., N, ...]``; epoch n is read after the
+        R-th prediction of cycle n.
+    """
+
+    frames: SensorFrames
+    gnss: GnssEpochs
+
+
+def predictions_per_update(drive: Drive) -> int:
+    """R = T // N for a drive (static: from shapes)."""
+    num_steps = drive.truth.shape[-2]
+    num_epochs = drive.gnss.available.shape[-1]
+    if num_epochs == 0 or num_steps % num_epochs:
+        raise ValueError(
+            f"drive: steps T={num_steps} must be a positive multiple of epochs N={num_epochs}"
+        )
+    return num_steps // num_epochs
+
+
+def to_cycles(frames: SensorFrames, gnss: GnssEpochs) -> Cycles:
+    """Reshape frames ``[..., T, C]`` into cycles ``[..., N, R, C]`` with R = T // N.
+
+    Args:
+      frames: frames with ``T`` steps.
+      gnss: epochs with ``N`` epochs, ``T % N == 0``.
+
+    Returns:
+      :class:`Cycles`.
+    """
+    num_steps = frames.dt.shape[-1]
+    num_epochs = gnss.available.shape[-1]
+    if num_epochs == 0 or num_steps % num_epochs:
+        raise ValueError(
+            f"frames.dt: T={num_steps} steps must be a positive multiple of "
+            f"gnss.available's N={num_epochs} epochs"
+        )
+    r = num_steps // num_epochs
+    lead = frames.dt.shape[:-1]
+
+    def cut(a):
+        return a.reshape(*lead, num_epochs, r, *a.shape[len(lead) + 1 :])
+
+    return Cycles(frames=SensorFrames(*(cut(a) for a in frames)), gnss=gnss)
+
+
+def drive_cycles(drive: Drive) -> Cycles:
+    """The filter input of a drive (see :func:`to_cycles`)."""
+    return to_cycles(drive.frames, drive.gnss)
+
+
+def epoch_truth(drive: Drive) -> chex.Array:
+    """True state at each GNSS epoch's step, ``[..., N, 4]``."""
+    r = predictions_per_update(drive)
+    return drive.truth[..., r - 1 :: r, :]
+
+
+def decimate_gnss(drive: Drive, factor: int) -> Drive:
+    """Keep every ``factor``-th epoch so the update rate drops by ``factor``.
+
+    The kept epochs are those ending each new, longer cycle (epochs factor-1, 2 factor-1,
+    ...), so they stay on the grid convention above and R grows by ``factor``.
+    """
+    num_epochs = drive.gnss.available.shape[-1]
+    if factor < 1 or num_epochs % factor:
+        raise ValueError(f"factor: expected a divisor of the {num_epochs} epochs, got {factor}")
+    keep = slice(factor - 1, None, factor)
+    g = drive.gnss
+    gnss = GnssEpochs(
+        z=g.z[..., keep, :],
+        std=g.std[..., keep, :],
+        num_satellites=g.num_satellites[..., keep],
+        dop=g.dop[..., keep],
+        solution_type=g.solution_type[..., keep],
+        available=g.available[..., keep],
+    )
+    return drive._replace(gnss=gnss, environment=drive.environment[..., keep])
+
+
+def control_from_frames(frames: SensorFrames) -> chex.Array:
+    """The control u = [v, a, omega], ``[..., T, 3]``: chassis speed, chassis forward
+    acceleration, IMU yaw rate."""
+    return jnp.stack(
+        [
+            frames.chassis[..., CHASSIS_SPEED],
+            frames.chassis[..., CHASSIS_ACCEL_FORWARD],
+            frames.imu[..., IMU_GZ],
+        ],
+        axis=-1,
+    )
+
+
+def stack_drives(drives: list[Drive]) -> Drive:
+    """Stack same-shaped drives into one batched drive (numpy, leading axis)."""
+    return jax.tree.map(lambda *xs: np.stack(xs), *drives)

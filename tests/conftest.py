@@ -1,0 +1,97 @@
+"""Shared fixtures: a tiny model, its parameters and synthetic cycles (no simulator)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import default
+from jaxfuse import filter as jf
+from jaxfuse import nets, schema
+
+
+def tiny_model_config():
+    m = default.get_model_config()
+    m.motion_hidden = (16, 16, 16, 16, 8, 8, 8)
+    m.measurement_hidden = (16, 16, 16, 16)
+    m.measurement_lstm = 8
+    m.classifier_hidden = 8
+    m.fusion_encoder = 16
+    m.fusion_lstm = 16
+    m.fusion_decoder = (16, 8)
+    return m
+
+
+def synthetic_drive(num_cycles: int, r: int = 20, seed: int = 0, batch: int | None = None):
+    """A smooth circular-ish drive with noisy GNSS, built without the simulator."""
+    rng = np.random.default_rng(seed)
+    shape = () if batch is None else (batch,)
+    t_steps = num_cycles * r
+    dt = np.full((*shape, t_steps), 0.01, np.float32)
+    speed = 8.0 + 2.0 * np.sin(np.linspace(0, 3, t_steps)) + rng.normal(0, 0.1, (*shape, 1))
+    accel = np.gradient(speed, 0.01, axis=-1)
+    yaw_rate = 0.1 * np.cos(np.linspace(0, 5, t_steps)) * np.ones((*shape, 1))
+    psi0 = rng.uniform(-np.pi, np.pi, shape)
+    heading = psi0[..., None] + np.cumsum(yaw_rate * 0.01, axis=-1)
+    heading_before = np.concatenate([psi0[..., None], heading[..., :-1]], axis=-1)
+    x = np.cumsum(np.cos(heading_before) * speed * 0.01, axis=-1)
+    y = np.cumsum(np.sin(heading_before) * speed * 0.01, axis=-1)
+    truth = np.stack([x, y, speed, (heading + np.pi) % (2 * np.pi) - np.pi], -1)
+    initial = np.stack([np.zeros(shape), np.zeros(shape), speed[..., 0], psi0], -1)
+    imu = rng.normal(0, 0.05, (*shape, t_steps, 6))
+    imu[..., 2] += 9.81
+    imu[..., 5] = yaw_rate
+    chassis = rng.normal(0, 0.02, (*shape, t_steps, 10))
+    chassis[..., 0] = speed
+    chassis[..., 1:5] = speed[..., None]
+    chassis[..., 7] = accel
+    chassis[..., 9] = yaw_rate
+    epoch_truth = truth[..., r - 1 :: r, :]
+    z = epoch_truth + rng.normal(0, 1, epoch_truth.shape) * np.array([1.0, 1.0, 0.1, 0.02])
+    available = rng.uniform(size=(*shape, num_cycles)) > 0.2
+    z = np.where(available[..., None], z, np.nan)
+    gnss = schema.GnssEpochs(
+        z=z.astype(np.float32),
+        std=np.full(z.shape, 0.5, np.float32),
+        num_satellites=np.full(available.shape, 15.0, np.float32),
+        dop=np.full(available.shape, 1.2, np.float32),
+        solution_type=np.full(available.shape, int(schema.SolutionType.SINGLE), np.int32),
+        available=available,
+    )
+    frames = schema.SensorFrames(imu.astype(np.float32), chassis.astype(np.float32), dt)
+    return schema.Drive(
+        frames=frames,
+        gnss=gnss,
+        truth=truth.astype(np.float32),
+        initial_state=initial.astype(np.float32),
+        environment=np.zeros(available.shape, np.int32),
+    )
+
+
+@pytest.fixture(scope="session")
+def model():
+    return nets.make_model(tiny_model_config())
+
+
+@pytest.fixture(scope="session")
+def params(model):
+    params = jf.init_params(model, jax.random.key(0))
+    # Non-zero output layers, so tests see a filter whose corrections and gains vary.
+    return jax.tree.map(
+        lambda p: p + 0.05 * jax.random.normal(jax.random.key(1), p.shape), params
+    )
+
+
+@pytest.fixture(scope="session")
+def drive():
+    return synthetic_drive(num_cycles=10)
+
+
+@pytest.fixture(scope="session")
+def jitted_run(model):
+    return jax.jit(lambda params, carry, cycles: jf.run(model, params, carry, cycles))
+
+
+@pytest.fixture(scope="session")
+def zero_params(params):
+    return jax.tree.map(jnp.zeros_like, params)

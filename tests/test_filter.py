@@ -1,0 +1,206 @@
+"""The 20:1 recurrence: equations end to end, scan vs streaming, rates, gaps, gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import synthetic_drive
+from jaxfuse import filter as jf
+from jaxfuse import physics, schema
+
+
+def _run(model, params, drive, jit=True):
+    cycles = schema.drive_cycles(drive)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    fn = jax.jit(jf.run, static_argnums=0) if jit else jf.run
+    return fn(model, params, carry, cycles)
+
+
+def test_zero_networks_give_dead_reckoning_and_half_gain(model, zero_params, drive):
+    """With all-zero parameters delta_u = 0 and o = 0, so the cycle is the plain motion
+    model followed by X_upd = X_pred + 0.5 r (eq:fuse by hand)."""
+    _, out = _run(model, zero_params, drive)
+    cycles = schema.drive_cycles(drive)
+    u = schema.control_from_frames(cycles.frames)
+    state = jnp.asarray(drive.initial_state)
+    for n in range(cycles.frames.dt.shape[0]):
+        predicted = physics.rollout(state, u[n], cycles.frames.dt[n])
+        np.testing.assert_allclose(out.predicted[n], predicted, atol=1e-4)
+        x_pred = predicted[-1]
+        if drive.gnss.available[n]:
+            r = physics.innovation(drive.gnss.z[n], x_pred)
+            expected = physics.gated_update(x_pred, jnp.zeros(4), r)
+        else:
+            expected = x_pred
+        np.testing.assert_allclose(out.updated[n], expected, atol=1e-4)
+        state = out.updated[n]
+
+
+def test_jit_equals_eager(model, params, drive, jitted_run):
+    cycles = schema.drive_cycles(drive)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    _, eager = jf.run(model, params, carry, cycles)
+    _, jitted = jitted_run(params, carry, cycles)
+    for a, b in zip(eager, jitted, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_streaming_equals_scan(model, params, drive, jitted_run):
+    cycles = schema.drive_cycles(drive)
+    carry0 = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    final_scan, outputs = jitted_run(params, carry0, cycles)
+    step = jf.make_step(model)
+    carry = carry0
+    for n in range(cycles.frames.dt.shape[0]):
+        inputs = jax.tree.map(lambda a, n=n: a[n], jf.CycleInputs(cycles.frames, cycles.gnss))
+        carry, out = step(params, carry, inputs)
+        np.testing.assert_allclose(out.updated, outputs.updated[n], atol=1e-5)
+        np.testing.assert_allclose(out.predicted, outputs.predicted[n], atol=1e-5)
+    for a, b in zip(jax.tree.leaves(carry), jax.tree.leaves(final_scan), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+@pytest.mark.parametrize("factor", [1, 2, 5], ids=["R20", "R40", "R100"])
+def test_update_rates_share_the_same_predictions_without_gnss(model, params, factor):
+    """R is static per compile: a 5 Hz model runs at 2.5 Hz and 1 Hz. With no messages the
+    prediction chain must not depend on how it is cut into cycles."""
+    drive = synthetic_drive(num_cycles=20, seed=3)
+    silent = drive._replace(gnss=drive.gnss._replace(available=np.zeros(20, bool)))
+    _, reference = _run(model, params, silent)
+    decimated = schema.decimate_gnss(silent, factor)
+    assert schema.predictions_per_update(decimated) == 20 * factor
+    _, out = _run(model, params, decimated)
+    assert out.predicted.shape == (20 // factor, 20 * factor, 4)
+    np.testing.assert_allclose(
+        out.predicted.reshape(-1, 4), reference.predicted.reshape(-1, 4), atol=1e-4
+    )
+
+
+@pytest.mark.parametrize("factor", [2, 5], ids=["R40", "R100"])
+def test_lower_update_rates_use_the_gnss_they_keep(model, params, factor):
+    drive = synthetic_drive(num_cycles=20, seed=4)
+    drive = drive._replace(gnss=drive.gnss._replace(available=np.ones(20, bool),
+                                                    z=np.nan_to_num(drive.gnss.z)))
+    decimated = schema.decimate_gnss(drive, factor)
+    _, out = _run(model, params, decimated)
+    assert np.isfinite(out.updated).all()
+    np.testing.assert_array_less(0.0, np.abs(out.updated - out.predicted[:, -1]).sum(-1))
+
+
+def test_missing_epoch_skips_update_and_holds_lstms(model, params, drive):
+    cycles = schema.drive_cycles(drive)
+    one = jax.tree.map(lambda a: a[:1], cycles)
+    one = one._replace(
+        gnss=one.gnss._replace(available=np.zeros(1, bool), z=np.full((1, 4), np.nan))
+    )
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    carry = carry._replace(fusion_lstm=(jnp.ones(16), jnp.ones(16)))
+    final, out = jf.run(model, params, carry, one)
+    np.testing.assert_array_equal(out.updated[0], out.predicted[0, -1])
+    np.testing.assert_array_equal(out.gain, 0.0)
+    for held, before in zip(
+        (*final.measurement_lstm, *final.fusion_lstm),
+        (*carry.measurement_lstm, *carry.fusion_lstm),
+        strict=True,
+    ):
+        np.testing.assert_array_equal(held, before)
+    assert not np.allclose(final.motion_window, carry.motion_window)  # motion still advances
+
+
+def test_unmeasured_component_is_not_corrected(model, params, drive):
+    z = np.array(drive.gnss.z)
+    available = np.ones_like(drive.gnss.available)
+    z[:, 3] = np.nan  # no heading measurement at all
+    z[:, :3] = np.nan_to_num(z[:, :3])
+    no_heading = drive._replace(gnss=drive.gnss._replace(z=z, available=available))
+    _, out = _run(model, params, no_heading)
+    np.testing.assert_allclose(out.updated[:, 3], out.predicted[:, -1, 3], atol=1e-6)
+    assert np.abs(out.updated[:, :2] - out.predicted[:, -1, :2]).max() > 1e-3
+
+
+def _loss(model, params, frames, drive, dropout_rng=None):
+    cycles = schema.to_cycles(frames, drive.gnss)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    _, out = jf.run(model, params, carry, cycles, dropout_rng)
+    error = physics.state_difference(out.updated, schema.epoch_truth(drive))
+    return jnp.sum(error**2)
+
+
+def test_gradients_wrt_parameters_and_sensor_inputs_are_finite(model, params, drive):
+    frames = jax.tree.map(jnp.asarray, drive.frames)
+    grad_params, grad_frames = jax.jit(
+        jax.grad(lambda p, f: _loss(model, p, f, drive, jax.random.key(0)), argnums=(0, 1))
+    )(params, frames)
+    for leaf in (*jax.tree.leaves(grad_params), grad_frames.imu, grad_frames.chassis):
+        assert np.isfinite(leaf).all()
+    assert max(float(jnp.abs(g).max()) for g in jax.tree.leaves(grad_params)) > 0
+    assert float(jnp.abs(grad_frames.chassis[..., schema.CHASSIS_SPEED]).max()) > 0
+
+
+def test_calibration_parameter_differentiates_through_outer_jit(model, drive):
+    """A wheel/vehicle speed scale, calibrated through the whole filter inside an outer
+    jitted function: the gradient is finite, matches finite differences, and points from
+    a 5 % too-high scale back towards 1."""
+    params = jf.init_params(model, jax.random.key(0))  # delta_u = 0: dead reckoning
+    silent = drive._replace(gnss=drive.gnss._replace(available=np.zeros_like(drive.gnss.available)))
+
+    @jax.jit
+    def calibration_loss(scale):
+        chassis = jnp.asarray(silent.frames.chassis)
+        chassis = chassis.at[..., : schema.CHASSIS_WHEELS.stop].multiply(scale)
+        return _loss(model, params, silent.frames._replace(chassis=chassis), silent)
+
+    scale = jnp.float32(1.05)
+    grad = jax.grad(calibration_loss)(scale)
+    eps = 1e-3
+    numeric = (calibration_loss(scale + eps) - calibration_loss(scale - eps)) / (2 * eps)
+    assert np.isfinite(grad) and grad > 0
+    np.testing.assert_allclose(grad, numeric, rtol=2e-2)
+    assert calibration_loss(jnp.float32(1.0)) < calibration_loss(scale)
+
+
+def test_vmap_over_vehicles_equals_each_vehicle(model, params):
+    batch = synthetic_drive(num_cycles=5, seed=7, batch=3)
+    cycles = schema.drive_cycles(batch)
+    carry = jf.init_carry(model, jnp.asarray(batch.initial_state))
+    _, out = jax.jit(jax.vmap(lambda c, x: jf.run(model, params, c, x)))(carry, cycles)
+    for i in range(3):
+        one = jax.tree.map(lambda a, i=i: a[i], batch)
+        _, single = _run(model, params, one, jit=False)
+        np.testing.assert_allclose(out.updated[i], single.updated, atol=1e-4)
+
+
+def test_dropout_is_on_only_with_a_key_and_deterministic_per_key(model, params, drive):
+    frames = jax.tree.map(jnp.asarray, drive.frames)
+    loss = jax.jit(lambda key: _loss(model, params, frames, drive, key))
+    plain = _loss(model, params, frames, drive)
+    a, b, c = loss(jax.random.key(1)), loss(jax.random.key(1)), loss(jax.random.key(2))
+    assert a == b
+    assert a != c and a != plain
+
+
+def test_jitted_run_compiles_once_per_shape(model, params):
+    traces = []
+
+    @jax.jit
+    def counted(params, carry, cycles):
+        traces.append(1)
+        return jf.run(model, params, carry, cycles)
+
+    for seed in (10, 11):
+        drive = synthetic_drive(num_cycles=6, seed=seed)
+        counted(params, jf.init_carry(model, jnp.asarray(drive.initial_state)),
+                schema.drive_cycles(drive))
+    assert len(traces) == 1
+
+
+def test_no_nan_from_garbage_gnss(model, params, drive):
+    gnss = drive.gnss._replace(
+        z=np.where(np.isfinite(drive.gnss.z), drive.gnss.z + 3e6, 1e30).astype(np.float32),
+        std=-np.ones_like(drive.gnss.std),
+        num_satellites=np.zeros_like(drive.gnss.num_satellites),
+        solution_type=np.full_like(drive.gnss.solution_type, 17),
+    )
+    _, out = _run(model, params, drive._replace(gnss=gnss))
+    assert np.isfinite(out.updated).all() and np.isfinite(out.predicted).all()

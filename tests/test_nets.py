@@ -1,0 +1,90 @@
+"""The networks: sizes from the config, paper structure, dropout, absent inputs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from configs import default, paper
+from jaxfuse import filter as jf
+from jaxfuse import nets, schema
+
+
+def test_parameter_shapes_follow_the_paper_structure(model, params):
+    p = params["params"]
+    motion = p["motion_net"]["MLP_0"]
+    assert len(motion) == 7  # seven hidden layers
+    assert motion["Dense_4"]["kernel"].shape[-1] == model.motion_feature_dim  # Q at the fifth
+    assert p["motion_net"]["Dense_0"]["kernel"].shape == (8, 3)  # delta u
+    assert len(p["measurement_net"]["MLP_0"]) == 4  # four linear layers, then the LSTM
+    assert "OptimizedLSTMCell_0" in p["measurement_net"]
+    assert len(p["classifier"]) == 2  # two linear layers
+    fusion = p["fusion_net"]
+    assert len(fusion["MLP_0"]) == 1 and len(fusion["MLP_1"]) == 2  # encoder; decoder hidden
+    encoder_in = fusion["MLP_0"]["Dense_0"]["kernel"].shape[0]
+    assert encoder_in == model.measurement_lstm + 20 * model.motion_feature_dim + 4
+    assert fusion["Dense_0"]["kernel"].shape[-1] == 4  # o
+
+
+def test_untrained_model_is_dead_reckoning_with_configured_gain(model):
+    params = jf.init_params(model, jax.random.key(0))
+    delta_u, q = model.apply(params, jnp.ones(6), jnp.ones(10), method="motion")
+    np.testing.assert_array_equal(delta_u, 0.0)
+    assert q.shape == (model.motion_feature_dim,)
+    carry = model.initial_lstm_carry(model.fusion_lstm)
+    _, o = model.apply(
+        params, carry, jnp.ones(model.measurement_lstm), jnp.ones((20, model.motion_feature_dim)),
+        jnp.ones(4), method="fuse",
+    )
+    np.testing.assert_allclose(o, model.gain_logit_init)
+
+
+def test_dropout_only_in_training(model, params):
+    frame = (jnp.ones((32, 6)), jnp.ones((32, 10)))
+    eval_a = model.apply(params, *frame, method="motion")
+    eval_b = model.apply(params, *frame, method="motion")
+    train = model.apply(params, *frame, False, method="motion", rngs={"dropout": jax.random.key(0)})
+    np.testing.assert_array_equal(eval_a[0], eval_b[0])
+    assert not np.allclose(eval_a[1], train[1])
+
+
+def test_gnss_quality_inputs_flag_absent_fields():
+    gnss = schema.GnssEpochs(
+        z=jnp.array([1.0, 2.0, 3.0, jnp.nan]),
+        std=jnp.array([0.01, 0.01, jnp.nan, -1.0]),
+        num_satellites=jnp.array(jnp.nan),
+        dop=jnp.array(2.5),
+        solution_type=jnp.array(int(schema.SolutionType.UNKNOWN)),
+        available=jnp.array(True),
+    )
+    x = nets.gnss_quality_inputs(gnss)
+    assert np.isfinite(x).all()
+    np.testing.assert_allclose(x[:2], [0.0, 0.0])  # satellites not reported
+    np.testing.assert_allclose(x[2:6], [-2.0, -2.0, 0.0, -4.0])  # log10 std, floored
+    np.testing.assert_allclose(x[6:10], [1.0, 1.0, 0.0, 1.0])  # std present flags
+    np.testing.assert_allclose(x[10:12], [0.5, 1.0])  # dop / 5 and present
+    np.testing.assert_allclose(x[12:17], 0.0)  # unknown solution type: no one-hot
+    np.testing.assert_allclose(x[17:21], [1.0, 1.0, 1.0, 0.0])  # heading unmeasured
+    np.testing.assert_allclose(x[21], 1.0)
+
+
+def test_widths_come_from_the_config():
+    config = default.get_model_config()
+    config.motion_hidden = (8, 8, 8, 8, 5, 8, 8)
+    model = nets.make_model(config)
+    params = jf.init_params(model, jax.random.key(0))
+    assert params["params"]["motion_net"]["MLP_0"]["Dense_4"]["kernel"].shape == (8, 5)
+
+
+def test_parameter_counts_at_paper_sizes():
+    model = nets.make_model(paper.get_model_config())
+    counts = nets.parameter_counts(jf.init_params(model, jax.random.key(0)))
+    # MotionNet: 16->128, 3x 128->128, 128->64, 2x 64->64, 64->3 (weights + biases).
+    expected_motion = (16 * 128 + 128) + 3 * (128 * 128 + 128) + (128 * 64 + 64) + 2 * (
+        64 * 64 + 64
+    ) + (64 * 3 + 3)
+    assert counts["motion_net"] == expected_motion
+    assert counts["classifier"] == (64 * 64 + 64) + (64 * 3 + 3)
+    assert sum(counts.values()) == sum(x.size for x in jax.tree.leaves(model.init(
+        jax.random.key(0), jnp.zeros(6), jnp.zeros(10), jax.tree.map(
+            jnp.asarray, schema.GnssEpochs(np.zeros(4), np.ones(4), 0.0, 1.0, 0, True))
+    )))

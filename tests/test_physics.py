@@ -1,0 +1,101 @@
+"""The paper's equations against hand-computed values, and under jit / vmap / grad."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxfuse import physics
+
+TRANSFORMS = {"eager": lambda f: f, "jit": jax.jit}
+
+
+@pytest.mark.parametrize("transform", TRANSFORMS.values(), ids=TRANSFORMS.keys())
+def test_wrap_angle_to_half_open_interval(transform):
+    a = jnp.array([0.0, np.pi, -np.pi, 3 * np.pi / 2, -3 * np.pi / 2, 7.0, 2 * np.pi])
+    expected = np.array([0.0, -np.pi, -np.pi, -np.pi / 2, np.pi / 2, 7.0 - 2 * np.pi, 0.0])
+    np.testing.assert_allclose(transform(physics.wrap_angle)(a), expected, atol=1e-6)
+
+
+@pytest.mark.parametrize("transform", TRANSFORMS.values(), ids=TRANSFORMS.keys())
+def test_motion_step_matches_hand_computation(transform):
+    state = jnp.array([1.0, 2.0, 3.0, np.pi / 2])
+    u = jnp.array([4.0, 0.5, 0.2])
+    out = transform(physics.motion_step)(state, u, jnp.array(0.1))
+    # x += cos(pi/2) 4 0.1 = 0; y += sin(pi/2) 4 0.1 = 0.4; v += 0.05; psi += 0.02.
+    np.testing.assert_allclose(out, [1.0, 2.4, 3.05, np.pi / 2 + 0.02], atol=1e-6)
+
+
+def test_motion_step_position_moves_with_control_speed_not_state_speed():
+    state = jnp.array([0.0, 0.0, 100.0, 0.0])  # the state speed must not move x
+    out = physics.motion_step(state, jnp.array([2.0, 0.0, 0.0]), jnp.array(0.5))
+    np.testing.assert_allclose(out, [1.0, 0.0, 100.0, 0.0], atol=1e-6)
+
+
+def test_motion_step_wraps_heading_and_broadcasts():
+    states = jnp.array([[0.0, 0.0, 0.0, 3.1], [0.0, 0.0, 0.0, -3.1]])
+    u = jnp.array([[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]])
+    out = physics.motion_step(states, u, jnp.array([0.1, 0.1]))
+    np.testing.assert_allclose(out[:, 3], [3.2 - 2 * np.pi, -3.2 + 2 * np.pi], atol=1e-5)
+
+
+def test_rollout_equals_sequential_motion_steps():
+    rng = np.random.default_rng(0)
+    state = jnp.array([3.0, -2.0, 5.0, 3.0])  # near +pi, so the heading wraps inside
+    u = jnp.asarray(rng.normal(size=(3, 40, 3)) * [5.0, 1.0, 0.5] + [8.0, 0.0, 0.3], jnp.float32)
+    dt = jnp.asarray(rng.uniform(0.008, 0.012, (3, 40)), jnp.float32)
+
+    def step(s, xs):
+        s = physics.motion_step(s, *xs)
+        return s, s
+
+    _, sequential = jax.vmap(lambda u_, dt_: jax.lax.scan(step, state, (u_, dt_)))(u, dt)
+    closed_form = physics.rollout(jnp.broadcast_to(state, (3, 4)), u, dt)
+    np.testing.assert_allclose(closed_form, sequential, atol=2e-5)
+
+
+def test_motion_jacobian_matches_jacfwd():
+    state = jnp.array([1.0, 2.0, 3.0, 0.7])
+    u, dt = jnp.array([4.0, 0.5, 0.2]), jnp.array(0.1)
+    expected = jax.jacfwd(physics.motion_step)(state, u, dt)
+    np.testing.assert_allclose(physics.motion_jacobian(state, u, dt), expected, atol=1e-6)
+
+
+def test_state_difference_wraps_heading_signed():
+    a = jnp.array([5.0, 1.0, 2.0, -3.1])
+    b = jnp.array([1.0, 3.0, 2.5, 3.1])
+    # -3.1 - 3.1 = -6.2 wraps to +0.0832: a small positive error, not ~2 pi.
+    np.testing.assert_allclose(
+        physics.state_difference(a, b), [4.0, -2.0, -0.5, -6.2 + 2 * np.pi], atol=1e-5
+    )
+
+
+def test_innovation_and_normalization():
+    z = jnp.array([10.0, 0.0, 1.0, 0.1])
+    x = jnp.array([0.0, 0.0, 1.5, -0.1])
+    r = physics.innovation(z, x)
+    np.testing.assert_allclose(r, [10.0, 0.0, -0.5, 0.2], atol=1e-6)
+    c = jnp.array([5.0, 5.0, 1.0, 0.2])
+    np.testing.assert_allclose(
+        physics.normalize_innovation(r, c), np.tanh([2.0, 0.0, -0.5, 1.0]), atol=1e-6
+    )
+
+
+def test_gated_update_is_sigmoid_weighted_and_wrapped():
+    x = jnp.array([0.0, 1.0, 2.0, 3.0])
+    r = jnp.array([2.0, -2.0, 1.0, 0.5])
+    o = jnp.array([0.0, 100.0, -100.0, 0.0])
+    out = physics.gated_update(x, o, r)
+    np.testing.assert_allclose(out, [1.0, -1.0, 2.0, 3.25 - 2 * np.pi], atol=1e-5)
+
+
+def test_gradients_are_finite_through_every_function():
+    def scalar(state, u):
+        pred = physics.rollout(state, jnp.broadcast_to(u, (20, 3)), jnp.full(20, 0.01))
+        r = physics.innovation(jnp.array([1.0, 1.0, 1.0, 3.14]), pred[-1])
+        r_tilde = physics.normalize_innovation(r, jnp.array([5.0, 5.0, 1.0, 0.2]))
+        return physics.gated_update(pred[-1], r_tilde, r).sum()
+
+    grads = jax.grad(scalar, argnums=(0, 1))(jnp.array([0.0, 0.0, 5.0, -3.1]), jnp.ones(3))
+    assert all(bool(jnp.isfinite(g).all()) for g in grads)
+    assert float(jnp.abs(grads[1]).sum()) > 0
