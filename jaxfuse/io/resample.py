@@ -1,0 +1,259 @@
+"""Time alignment shared by the log readers: the prediction grid, resampling, assembly.
+
+Both readers (comma2k19 and the open log format) hand their streams, already in the
+jaxfuse frames and units and on one clock, to this module, which alone decides where the
+prediction steps and GNSS epochs fall.
+
+The grid is built from the GNSS fix times, so that each epoch sits exactly at its own
+time (no interpolation of a measurement): consecutive epochs are ``R`` prediction steps
+apart with ``R = round(period * rate_hz)`` and the ``R`` steps of a cycle split it evenly.
+With regular fix times the grid is uniform (10 ms for 10 Hz fixes and a 100 Hz grid);
+where fix times jitter, ``dt`` follows them (the schema makes ``dt`` data). A gap of about
+``k`` periods between fixes becomes ``k - 1`` epochs with ``available = False``; a fix
+less than half a period after the previous one is dropped. Epoch ``n`` is the last step
+of cycle ``n``, step ``(n + 1) * R - 1``, and the initial state is at the start of cycle 0.
+IMU, chassis and truth are linearly interpolated onto the step times (headings unwrapped
+first); the grid is trimmed to the window where every stream exists.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from jaxfuse.schema import (
+    CHASSIS_DIM,
+    IMU_DIM,
+    STATE_DIM,
+    Drive,
+    Environment,
+    GnssEpochs,
+    SensorFrames,
+    SolutionType,
+)
+
+DEFAULT_RATE_HZ = 100.0
+
+
+class Grid(NamedTuple):
+    """Prediction steps and GNSS epochs on the readers' common clock.
+
+    Attributes:
+      step_times: ``[T]`` time of each prediction step, s, strictly increasing.
+      initial_time: time of the initial state, one step before step 0, s.
+      epoch_times: ``[N]`` time of epoch n, equal to ``step_times[(n + 1) * R - 1]``, s.
+      fix_index: ``[N]`` int, index of the fix read at each epoch, -1 for none.
+      predictions_per_update: R, steps per epoch (``T = N * R``).
+    """
+
+    step_times: np.ndarray
+    initial_time: float
+    epoch_times: np.ndarray
+    fix_index: np.ndarray
+    predictions_per_update: int
+
+
+class GnssTable(NamedTuple):
+    """GNSS fixes at their own times, in the world frame (inputs of :func:`assemble_drive`).
+
+    Attributes:
+      t: ``[M]`` fix times, s.
+      z: ``[M, 4]`` [x, y, v, psi] (m, m, m/s, rad); NaN where not measured.
+      std: ``[M, 4]`` reported standard deviations, NaN where not reported.
+      num_satellites: ``[M]`` satellites, NaN where not reported.
+      dop: ``[M]`` dilution of precision, NaN where not reported.
+      solution_type: ``[M]`` int, a :class:`SolutionType`.
+      environment: ``[M]`` int, an :class:`Environment`.
+      available: ``[M]`` bool, False for a row that stands for an epoch with no message
+        (its values are kept as they are, as the schema allows any value there).
+    """
+
+    t: np.ndarray
+    z: np.ndarray
+    std: np.ndarray
+    num_satellites: np.ndarray
+    dop: np.ndarray
+    solution_type: np.ndarray
+    environment: np.ndarray
+    available: np.ndarray
+
+
+def wrap_angle(angle) -> np.ndarray:
+    """Wrap radians to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def make_grid(
+    fix_times,
+    t_lo: float,
+    t_hi: float,
+    rate_hz: float = DEFAULT_RATE_HZ,
+    period: float | None = None,
+) -> Grid:
+    """The prediction grid whose epochs sit at the fix times (see the module docstring).
+
+    Args:
+      fix_times: ``[M]`` fix times, s, strictly increasing.
+      t_lo, t_hi: the window where all other streams exist, s; the initial state and
+        every step fall inside it.
+      rate_hz: nominal prediction rate, Hz.
+      period: nominal GNSS period, s; default the median interval between fixes.
+
+    Returns:
+      :class:`Grid`.
+    """
+    fix_times = np.asarray(fix_times, np.float64)
+    if fix_times.ndim != 1 or fix_times.size < 2:
+        raise ValueError(f"fix_times: expected at least 2 fixes, got shape {fix_times.shape}")
+    gaps = np.diff(fix_times)
+    if np.any(gaps <= 0):
+        row = int(np.argmax(gaps <= 0)) + 1
+        raise ValueError(f"fix_times: expected strictly increasing times; row {row} is not")
+    if period is None:
+        period = float(np.median(gaps))
+    r = max(1, round(period * rate_hz))
+
+    keep = np.concatenate([[True], gaps >= 0.5 * period])
+    kept = np.flatnonzero(keep)
+    times = fix_times[kept]
+    slots = np.concatenate([[0], np.cumsum(np.maximum(np.rint(np.diff(times) / period), 1))])
+    slots = slots.astype(np.int64)
+    slot_times = np.interp(np.arange(slots[-1] + 1), slots, times)
+    slot_fix = np.full(slot_times.size, -1, np.int64)
+    slot_fix[slots] = kept
+    # Cycle n runs from the previous slot's time to slot n's time; slot 0's cycle starts
+    # one nominal period earlier.
+    starts = np.concatenate([[slot_times[0] - period], slot_times[:-1]])
+    valid = np.flatnonzero((starts >= t_lo) & (slot_times <= t_hi))
+    if valid.size == 0:
+        raise ValueError(
+            f"no GNSS epoch between t={t_lo:.3f} s and t={t_hi:.3f} s, where every stream exists"
+        )
+    first, last = int(valid[0]), int(valid[-1])
+    bounds = np.concatenate([[starts[first]], slot_times[first : last + 1]])
+    num_epochs = last - first + 1
+    steps = np.interp(np.arange(1, num_epochs * r + 1) / r, np.arange(num_epochs + 1), bounds)
+    return Grid(
+        step_times=steps,
+        initial_time=float(bounds[0]),
+        epoch_times=bounds[1:],
+        fix_index=slot_fix[first : last + 1],
+        predictions_per_update=r,
+    )
+
+
+def decimate_grid(grid: Grid, factor: int) -> Grid:
+    """Keep every ``factor``-th epoch (dropping the tail so N divides), R grows by factor.
+
+    The kept epochs end each longer cycle, as :func:`jaxfuse.schema.decimate_gnss` does.
+    """
+    if factor < 1:
+        raise ValueError(f"factor: expected >= 1, got {factor}")
+    num_epochs = grid.epoch_times.size // factor
+    if num_epochs == 0:
+        raise ValueError(f"factor: {factor} exceeds the {grid.epoch_times.size} epochs")
+    r = grid.predictions_per_update * factor
+    keep = slice(factor - 1, num_epochs * factor, factor)
+    return Grid(
+        step_times=grid.step_times[: num_epochs * r],
+        initial_time=grid.initial_time,
+        epoch_times=grid.epoch_times[keep],
+        fix_index=grid.fix_index[keep],
+        predictions_per_update=r,
+    )
+
+
+def resample(t_new, t, values) -> np.ndarray:
+    """Linear interpolation of a stream onto new times, column by column.
+
+    Times that equal the stream's own are passed through bit for bit (so an exported
+    drive reads back identically).
+
+    Args:
+      t_new: ``[K]`` times, s.
+      t: ``[M]`` the stream's times, s, increasing.
+      values: ``[M]`` or ``[M, C]`` samples.
+
+    Returns:
+      ``[K]`` or ``[K, C]`` float64.
+    """
+    t_new = np.asarray(t_new, np.float64)
+    t = np.asarray(t, np.float64)
+    values = np.asarray(values, np.float64)
+    if t.shape == t_new.shape and np.array_equal(t, t_new):
+        return values.copy()
+    if values.ndim == 1:
+        return np.interp(t_new, t, values)
+    return np.stack([np.interp(t_new, t, column) for column in values.T], axis=-1)
+
+
+def resample_angle(t_new, t, angle) -> np.ndarray:
+    """:func:`resample` for an angle in radians: unwrapped, interpolated, wrapped."""
+    t_new = np.asarray(t_new, np.float64)
+    if np.shape(t) == t_new.shape and np.array_equal(t, t_new):
+        return np.asarray(angle, np.float64).copy()
+    return wrap_angle(np.interp(t_new, t, np.unwrap(np.asarray(angle, np.float64))))
+
+
+def resample_truth(grid: Grid, t, state) -> np.ndarray:
+    """Truth [x, y, v, psi] at the initial time and every step, ``[T + 1, 4]`` float64."""
+    times = np.concatenate([[grid.initial_time], grid.step_times])
+    state = np.asarray(state, np.float64)
+    return np.concatenate(
+        [resample(times, t, state[:, :3]), resample_angle(times, t, state[:, 3])[:, None]],
+        axis=-1,
+    )
+
+
+def assemble_drive(grid: Grid, imu, chassis, gnss: GnssTable, truth_with_initial) -> Drive:
+    """A :class:`Drive` from streams already on the grid and fixes at their own times.
+
+    Args:
+      grid: the :class:`Grid`.
+      imu: ``[T, 6]`` IMU on the steps, vehicle frame.
+      chassis: ``[T, 10]`` chassis channels on the steps.
+      gnss: the fixes; epoch n reads fix ``grid.fix_index[n]``.
+      truth_with_initial: ``[T + 1, 4]`` truth at the initial time, then every step.
+
+    Returns:
+      The drive, float32 (int32 labels, bool availability); epochs without a row have NaN
+      values, UNKNOWN solution type and environment and are not available.
+    """
+    num_steps = grid.step_times.size
+    for name, array, width in (("imu", imu, IMU_DIM), ("chassis", chassis, CHASSIS_DIM)):
+        if np.shape(array) != (num_steps, width):
+            raise ValueError(f"{name}: expected shape {(num_steps, width)}, got {np.shape(array)}")
+    if np.shape(truth_with_initial) != (num_steps + 1, STATE_DIM):
+        raise ValueError(
+            f"truth: expected shape {(num_steps + 1, STATE_DIM)}, "
+            f"got {np.shape(truth_with_initial)}"
+        )
+    index = grid.fix_index
+    matched = index >= 0
+    take = np.where(matched, index, 0)
+
+    def gather(values, fill):
+        out = np.asarray(values)[take]
+        mask = matched.reshape(matched.shape + (1,) * (out.ndim - 1))
+        return np.where(mask, out, fill)
+
+    dt = np.diff(np.concatenate([[grid.initial_time], grid.step_times]))
+    truth = np.asarray(truth_with_initial, np.float64)
+    f32 = np.float32
+    return Drive(
+        frames=SensorFrames(
+            imu=np.asarray(imu, f32), chassis=np.asarray(chassis, f32), dt=dt.astype(f32)
+        ),
+        gnss=GnssEpochs(
+            z=gather(gnss.z, np.nan).astype(f32),
+            std=gather(gnss.std, np.nan).astype(f32),
+            num_satellites=gather(gnss.num_satellites, np.nan).astype(f32),
+            dop=gather(gnss.dop, np.nan).astype(f32),
+            solution_type=gather(gnss.solution_type, SolutionType.UNKNOWN).astype(np.int32),
+            available=gather(gnss.available, False).astype(bool),
+        ),
+        truth=truth[1:].astype(f32),
+        initial_state=truth[0].astype(f32),
+        environment=gather(gnss.environment, Environment.UNKNOWN).astype(np.int32),
+    )
