@@ -1,0 +1,366 @@
+"""Datasets: routes cut into segments, on-the-fly training batches, an evaluation cache.
+
+Determinism: route r of a split draws every random number from
+``SeedSequence([seed, SPLIT_IDS[split], r])`` (one child stream per module), and segment j
+is slot ``j % K`` of route ``j // K`` (K = ``segments_per_route``). A segment is therefore a
+pure function of (seed, split, j), whatever batch or slice produced it; train and test
+routes never share a seed because the split id is part of it.
+
+Layout of a route: ``warmup_s`` of driving (so delays, latency and re-acquisition have a
+history), then candidate windows of the split's duration back to back. train_long, test and
+trip keep all K windows; train_short simulates ``candidate_windows`` and keeps
+``poor_per_route`` windows where GNSS is poorest plus the rest at random, which balances
+good and poor samples as the paper does.
+
+Each segment is re-centred: its world origin is the true position one step before step 0
+(``initial_state`` has x = y = 0), headings stay absolute.
+
+Cache format (:func:`load_or_generate`): ``<cache_dir>/<split>.npz`` holding one array per
+:class:`jaxfuse.schema.Drive` leaf named by its path (``frames.imu``, ``gnss.z``, ...,
+``truth``, ``initial_state``, ``environment``) plus ``config_hash``; and
+``<cache_dir>/<split>.json``, the manifest ``{"format", "split", "config_hash",
+"segments", "steps", "epochs"}``. Both are written to a temporary file and moved into place
+with ``os.replace`` (npz first), and a cache is used only if both hashes match the config's.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Iterator, Sequence
+from typing import NamedTuple
+
+import ml_collections
+import numpy as np
+
+from jaxfuse import schema
+from jaxfuse.schema import Environment, SolutionType
+from jaxfuse.sim import gnss, processes, scenarios, sensors, vehicle
+from jaxfuse.sim.config import SPLITS
+
+SPLIT_IDS = {name: i + 1 for i, name in enumerate(SPLITS)}
+CACHE_FORMAT = "jaxfuse-sim-cache-v1"
+_STREAMS = ("driving", "environment", "road", "imu", "chassis", "gnss", "misc", "selection")
+_MAX_ROUTE_STEPS = 2_000_000  # steps simulated at once (bounds memory to ~1-2 GB)
+
+
+class Layout(NamedTuple):
+    """How a split's routes are laid out, in steps."""
+
+    steps_per_epoch: int  # R
+    warmup: int
+    window: int
+    candidates: int  # windows simulated per route
+    keep: int  # segments kept per route (K)
+
+    @property
+    def route_steps(self) -> int:
+        return self.warmup + self.candidates * self.window
+
+
+def steps_per_epoch(cfg: ml_collections.ConfigDict) -> int:
+    """R = imu_rate / gnss_rate, which must be a whole number."""
+    ratio = cfg.imu_rate_hz / cfg.gnss_rate_hz
+    if abs(ratio - round(ratio)) > 1e-9:
+        raise ValueError(f"gnss_rate_hz must divide imu_rate_hz, got ratio {ratio}")
+    return round(ratio)
+
+
+def layout(cfg: ml_collections.ConfigDict, split: str) -> Layout:
+    """The step layout of a split's routes."""
+    if split not in SPLIT_IDS:
+        raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
+    r = steps_per_epoch(cfg)
+    sc = cfg[split]
+
+    def whole_epochs(seconds):
+        return max(1, round(seconds * cfg.imu_rate_hz / r)) * r
+
+    keep = sc.segments_per_route
+    candidates = sc.get("candidate_windows", keep)
+    return Layout(r, whole_epochs(cfg.warmup_s), whole_epochs(sc.duration_s), candidates, keep)
+
+
+class RouteBatch(NamedTuple):
+    """Whole simulated routes, ``[B, T]`` / ``[B, N]`` leading axes (float64)."""
+
+    drive: schema.Drive
+    route_truth: np.ndarray  # [B, T, 4] truth, psi wrapped
+
+
+def _streams(cfg, split: str, route: int) -> dict[str, np.random.Generator]:
+    seq = np.random.SeedSequence([cfg.seed, SPLIT_IDS[split], route])
+    return {
+        name: np.random.default_rng(child)
+        for name, child in zip(_STREAMS, seq.spawn(len(_STREAMS)), strict=True)
+    }
+
+
+def simulate_routes(cfg: ml_collections.ConfigDict, split: str, routes: Sequence[int]):
+    """Simulate whole routes of a split.
+
+    Args:
+      cfg: the data config.
+      split: split name.
+      routes: route indices.
+
+    Returns:
+      :class:`jaxfuse.schema.Drive` of the whole routes ``[B, T_route, ...]`` (float64; the
+      world origin is each route's start), its ``initial_state`` the first sample.
+    """
+    lay = layout(cfg, split)
+    sc = cfg[split]
+    streams = [_streams(cfg, split, r) for r in routes]
+    pick = {name: [s[name] for s in streams] for name in _STREAMS}
+    steps = lay.route_steps
+    nominal = 1.0 / cfg.imu_rate_hz
+    dt = nominal * np.ones((len(routes), steps))
+    if cfg.dt_jitter > 0:
+        jitter = processes.normal(pick["misc"], (steps,))
+        dt = np.maximum(dt * (1.0 + cfg.dt_jitter * jitter), 0.1 * nominal)
+    psi0 = processes.uniform(pick["misc"], ()) * 2.0 * np.pi - np.pi
+    duration = float(dt.sum(axis=-1).max()) + 1.0
+    blocks = vehicle.stack_blocks(
+        [scenarios.sample_blocks(r, duration, cfg.driving, sc.driving_mix) for r in pick["driving"]]
+    )
+    traj = vehicle.simulate(blocks, dt, psi0, pick["road"], cfg)
+    maps = [
+        scenarios.sample_environment_map(
+            r, d, cfg.environment, sc.environment_mix, sc.get("min_tunnels", 0)
+        )
+        for r, d in zip(pick["environment"], traj.distance[:, -1], strict=True)
+    ]
+    epochs = gnss.epoch_truth(traj, lay.steps_per_epoch, cfg.gnss.latency_s, cfg.imu_rate_hz)
+    env = gnss.environment_along(maps, epochs)
+    receiver = gnss.receiver(epochs, env, pick["gnss"], cfg.gnss)
+    frames = schema.SensorFrames(
+        imu=sensors.imu(traj, pick["imu"], cfg.imu, cfg.imu_rate_hz),
+        chassis=sensors.chassis(traj, pick["chassis"], cfg),
+        dt=dt,
+    )
+    truth = np.stack([traj.x, traj.y, traj.v, processes.wrap_angle(traj.psi)], axis=-1)
+    return schema.Drive(
+        frames=frames,
+        gnss=receiver,
+        truth=truth,
+        initial_state=truth[:, 0],
+        environment=env.label.astype(np.int32),
+    )
+
+
+def poor_epochs(drive: schema.Drive) -> np.ndarray:
+    """Epochs where GNSS is poor: no fix, worse than RTK float, or not under open sky."""
+    g = drive.gnss
+    return (
+        ~g.available
+        | (g.solution_type < SolutionType.RTK_FLOAT)
+        | (drive.environment != Environment.OPEN_SKY)
+    )
+
+
+def _choose_windows(cfg, split: str, route: int, poor: np.ndarray, lay: Layout) -> np.ndarray:
+    """Window indices kept from one route (all of them unless the split selects)."""
+    if lay.candidates == lay.keep:
+        return np.arange(lay.keep)
+    rng = _streams(cfg, split, route)["selection"]
+    first = lay.warmup // lay.steps_per_epoch
+    per = lay.window // lay.steps_per_epoch
+    score = poor[first : first + lay.candidates * per].reshape(lay.candidates, per).mean(-1)
+    order = np.argsort(-(score + 1e-3 * rng.random(lay.candidates)), kind="stable")
+    n_poor = min(cfg[split].poor_per_route, int(np.sum(score > 0)))
+    rest = rng.permutation(order[n_poor:])
+    return np.concatenate([order[:n_poor], rest[: lay.keep - n_poor]])
+
+
+def _cut(route: schema.Drive, b: int, window: int, lay: Layout) -> schema.Drive:
+    """Window ``window`` of route ``b``, re-centred on its initial position (float32)."""
+    s0 = lay.warmup + window * lay.window
+    steps = slice(s0, s0 + lay.window)
+    r = lay.steps_per_epoch
+    epochs = slice(s0 // r, (s0 + lay.window) // r)
+    origin = route.truth[b, s0 - 1, :2]
+    shift = np.concatenate([origin, [0.0, 0.0]])
+    g = route.gnss
+    f32 = np.float32
+    return schema.Drive(
+        frames=schema.SensorFrames(
+            imu=route.frames.imu[b, steps].astype(f32),
+            chassis=route.frames.chassis[b, steps].astype(f32),
+            dt=route.frames.dt[b, steps].astype(f32),
+        ),
+        gnss=schema.GnssEpochs(
+            z=(g.z[b, epochs] - shift).astype(f32),
+            std=g.std[b, epochs].astype(f32),
+            num_satellites=g.num_satellites[b, epochs].astype(f32),
+            dop=g.dop[b, epochs].astype(f32),
+            solution_type=g.solution_type[b, epochs].astype(np.int32),
+            available=g.available[b, epochs].astype(bool),
+        ),
+        truth=(route.truth[b, steps] - shift).astype(f32),
+        initial_state=(route.truth[b, s0 - 1] - shift).astype(f32),
+        environment=route.environment[b, epochs].astype(np.int32),
+    )
+
+
+def segments(cfg: ml_collections.ConfigDict, split: str, indices: Sequence[int]) -> schema.Drive:
+    """Segments by index, stacked ``[len(indices), ...]`` in the given order.
+
+    Routes are simulated once each, in chunks that bound memory.
+    """
+    lay = layout(cfg, split)
+    total = cfg[split].num_segments
+    indices = [int(i) for i in indices]
+    if any(i < 0 or i >= total for i in indices):
+        raise ValueError(f"indices: split {split!r} has segments 0..{total - 1}")
+    routes = sorted({i // lay.keep for i in indices})
+    per_chunk = max(1, _MAX_ROUTE_STEPS // lay.route_steps)
+    cut: dict[int, schema.Drive] = {}
+    for c in range(0, len(routes), per_chunk):
+        chunk = routes[c : c + per_chunk]
+        batch = simulate_routes(cfg, split, chunk)
+        poor = poor_epochs(batch)
+        for b, route in enumerate(chunk):
+            windows = _choose_windows(cfg, split, route, poor[b], lay)
+            for slot, w in enumerate(windows):
+                j = route * lay.keep + slot
+                if j < total:
+                    cut[j] = _cut(batch, b, int(w), lay)
+    return schema.stack_drives([cut[i] for i in indices])
+
+
+def generate_split(
+    cfg: ml_collections.ConfigDict, split: str, start: int = 0, count: int | None = None
+) -> schema.Drive:
+    """Segments ``start .. start + count - 1`` of a split, stacked ``[count, ...]``.
+
+    Args:
+      cfg: the data config.
+      split: ``train_short``, ``train_long``, ``test`` or ``trip``.
+      start: first segment index.
+      count: number of segments (default: to the end of the split).
+
+    Returns:
+      :class:`jaxfuse.schema.Drive`, numpy float32 (int32 labels and types, bool
+      availability); bit-identical for the same (seed, split, index) however sliced.
+    """
+    total = cfg[split].num_segments
+    count = total - start if count is None else count
+    return segments(cfg, split, range(start, start + count))
+
+
+def batch_indices(
+    cfg: ml_collections.ConfigDict, split: str, batch_size: int, epoch_seed: int, batch: int
+) -> np.ndarray:
+    """Segment indices of training batch ``batch`` (a pure function of its arguments).
+
+    Each epoch visits routes in a fresh random order (seeded by the data seed, the split,
+    ``epoch_seed`` and the epoch number) and a route's segments consecutively, so a batch
+    of size bs simulates about bs / K + 1 routes. The last partial batch of an epoch is
+    dropped.
+    """
+    lay = layout(cfg, split)
+    total = cfg[split].num_segments
+    per_epoch = total // batch_size
+    if per_epoch == 0:
+        raise ValueError(f"batch_size {batch_size} exceeds the {total} segments of {split!r}")
+    epoch, pos = divmod(batch, per_epoch)
+    seq = np.random.SeedSequence([cfg.seed, SPLIT_IDS[split], epoch_seed, epoch])
+    routes = np.random.default_rng(seq).permutation(-(-total // lay.keep))
+    order = (routes[:, None] * lay.keep + np.arange(lay.keep)).ravel()
+    order = order[order < total]
+    return order[pos * batch_size : (pos + 1) * batch_size]
+
+
+def batch_iterator(
+    cfg: ml_collections.ConfigDict,
+    split: str,
+    batch_size: int,
+    epoch_seed: int,
+    start_batch: int = 0,
+) -> Iterator[schema.Drive]:
+    """Endless on-the-fly training batches ``[batch_size, ...]``, resumable at any batch.
+
+    Batch b is ``segments(cfg, split, batch_indices(cfg, split, batch_size, epoch_seed, b))``:
+    a training run restarted at ``start_batch`` sees exactly the data it would have seen.
+    """
+    batch = start_batch
+    while True:
+        yield segments(cfg, split, batch_indices(cfg, split, batch_size, epoch_seed, batch))
+        batch += 1
+
+
+def config_hash(cfg: ml_collections.ConfigDict) -> str:
+    """SHA-256 of the data config (and the cache format), hex."""
+    text = json.dumps(cfg.to_dict(), sort_keys=True, default=repr) + CACHE_FORMAT
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _leaves(drive: schema.Drive) -> dict[str, np.ndarray]:
+    out = {}
+    for name, value in drive._asdict().items():
+        if isinstance(value, tuple):
+            out.update({f"{name}.{k}": v for k, v in value._asdict().items()})
+        else:
+            out[name] = value
+    return out
+
+
+def _from_leaves(arrays) -> schema.Drive:
+    def group(cls, prefix):
+        return cls(**{k: arrays[f"{prefix}.{k}"] for k in cls._fields})
+
+    return schema.Drive(
+        frames=group(schema.SensorFrames, "frames"),
+        gnss=group(schema.GnssEpochs, "gnss"),
+        truth=arrays["truth"],
+        initial_state=arrays["initial_state"],
+        environment=arrays["environment"],
+    )
+
+
+def _atomic_write(path: str, write) -> None:
+    folder = os.path.dirname(path) or "."
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def load_or_generate(cfg: ml_collections.ConfigDict, split: str, cache_dir: str) -> schema.Drive:
+    """A whole split from the disk cache, generating (and caching) it when stale or absent.
+
+    See the module docstring for the format. Safe against interrupted writes: a cache is
+    read only when its manifest and its arrays both carry the current config's hash.
+    """
+    os.makedirs(cache_dir, exist_ok=True)
+    npz_path = os.path.join(cache_dir, f"{split}.npz")
+    manifest_path = os.path.join(cache_dir, f"{split}.json")
+    digest = config_hash(cfg)
+    try:
+        with open(manifest_path) as f:
+            manifest = json.load(f)
+        if manifest.get("config_hash") == digest:
+            with np.load(npz_path) as data:
+                if str(data["config_hash"]) == digest:
+                    return _from_leaves({k: data[k] for k in data.files})
+    except (OSError, ValueError, KeyError):
+        pass
+    drive = generate_split(cfg, split)
+    arrays = _leaves(drive)
+    _atomic_write(npz_path, lambda f: np.savez(f, config_hash=np.array(digest), **arrays))
+    manifest = {
+        "format": CACHE_FORMAT,
+        "split": split,
+        "config_hash": digest,
+        "segments": int(drive.truth.shape[0]),
+        "steps": int(drive.truth.shape[1]),
+        "epochs": int(drive.environment.shape[1]),
+    }
+    _atomic_write(manifest_path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+    return drive
