@@ -1,0 +1,336 @@
+"""The EKF baselines: the paper's EKF and the tuned EKF, one implementation.
+
+State [x, y, v, psi] as everywhere in jaxfuse. Each cycle runs R predictions through the
+same motion model as the learned filter (:func:`jaxfuse.physics.rollout`, with the control
+u of :func:`jaxfuse.schema.control_from_frames`), propagating the covariance with the
+Jacobian :func:`jaxfuse.physics.motion_jacobian` (tested against ``jax.jacfwd``), then one
+full-state update (H = I) with the epoch's GNSS message.
+
+Noise model
+-----------
+* Process noise is continuous-time: Q_k = diag(q^2) dt_k, q = exp(log_process_std) in
+  state units per sqrt(second), so it means the same at any rate or jitter.
+* Measurement noise is built from the receiver's reported std per component. Where the
+  receiver reports none (NaN) or a non-positive value, ``exp(log_fallback_std)`` is used
+  instead. That std is then inflated and floored by solution type, in quadrature:
+  sigma^2 = (inflation * std)^2 + floor^2 (smooth, so the floor has a gradient).
+  Floors and inflations are indexed by ``solution_type + 1`` (UNKNOWN, NONE, SINGLE,
+  DGNSS, RTK_FLOAT, RTK_FIXED).
+* Each component i is gated on its normalised innovation r_i^2 / S_ii against
+  ``gate[i]`` (a chi-square(1) quantile): rejected components are not updated.
+
+The paper's EKF (:func:`paper_params`) has inflation 1, a negligible floor and the gate
+open (1e12); the tuned EKF switches gating, floors and inflation on and has its noise
+fitted on the training split (:mod:`jaxfuse.baselines.fit_ekf`). Same code, other params.
+
+Missing data
+------------
+Epochs with no message skip the update. A NaN component of z is unobserved: the masked
+update zeroes its row of H and gives it unit noise, which is exactly the update with that
+row removed (its gain column is zero), so no NaN and no huge number enters the algebra or a
+gradient. The covariance update is the Joseph form followed by symmetrisation, so it stays
+symmetric positive definite.
+
+During fitting the hard gate (a step function, zero gradient) is replaced by a soft one,
+``gate_softness`` > 0: the component's variance is divided by
+sigmoid((gate - r^2/S) / softness), which tends to the hard gate as softness -> 0.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxfuse import physics, schema
+from jaxfuse.baselines import Method
+
+NUM_TYPE_ROWS = schema.NUM_SOLUTION_TYPES + 1  # UNKNOWN gets row 0
+GATE_OPEN = 1e12  # a gate no finite normalised innovation reaches
+CHI2_1DOF_999 = 10.83  # chi-square(1) 99.9 % quantile
+_MIN_GATE_WEIGHT = 1e-6  # soft gate: variance grows at most 1e6-fold
+
+
+class EkfParams(NamedTuple):
+    """Noise parameters (pure arrays, so ``jax.grad`` fits them).
+
+    Attributes:
+      log_process_std: ``[4]`` log q, continuous-time process noise of [x, y, v, psi]
+        (m, m, m/s, rad per sqrt(s)).
+      log_initial_std: ``[4]`` log std of the initial covariance.
+      log_fallback_std: ``[4]`` log std used where the receiver reports none.
+      log_floor: ``[6, 4]`` log noise floor per solution type row and component.
+      log_inflation: ``[6, 4]`` log inflation of the reported std, same layout.
+      gate: ``[4]`` threshold on r_i^2 / S_ii per component.
+    """
+
+    log_process_std: chex.Array
+    log_initial_std: chex.Array
+    log_fallback_std: chex.Array
+    log_floor: chex.Array
+    log_inflation: chex.Array
+    gate: chex.Array
+
+
+class EkfCarry(NamedTuple):
+    """Mean ``[4]`` and covariance ``[4, 4]`` after the last update."""
+
+    state: chex.Array
+    covariance: chex.Array
+
+
+class EkfOutputs(NamedTuple):
+    """Per-cycle outputs (leading ``[N]`` from :func:`run`); the first two fields are
+    :class:`jaxfuse.schema.Estimates`'.
+
+    Attributes:
+      predicted: ``[R, 4]`` state after each prediction.
+      updated: ``[4]`` state after the update.
+      covariance: ``[4, 4]`` covariance after the update.
+      accepted: ``[4]`` bool, components that updated the state (observed and in gate).
+    """
+
+    predicted: chex.Array
+    updated: chex.Array
+    covariance: chex.Array
+    accepted: chex.Array
+
+
+def _log_rows(values) -> chex.Array:
+    """log of per-component ``values`` repeated for every solution-type row, ``[6, 4]``."""
+    return jnp.log(jnp.broadcast_to(jnp.asarray(values, jnp.float32), (NUM_TYPE_ROWS, 4)))
+
+
+def paper_params() -> EkfParams:
+    """The paper's EKF: fixed hand-set process noise, the receiver's std as reported.
+
+    q: chassis speed scale errors of ~1-2 % move position by ~0.2 m/sqrt(s) at city speed;
+    the state speed integrates the ESC acceleration, which sees gravity on grades
+    (~0.25 m/s^2 at 2.5 %), hence 0.5 m/s/sqrt(s); the gyro's uncompensated turn-on bias
+    (~0.003 rad/s) gives ~0.02 rad/sqrt(s). The fallback (receiver gave no std) is a
+    single-point fix's few metres, 0.5 m/s and 0.2 rad. The initial covariance is small
+    because every method starts from the truth. Inflation 1, floor 1e-6 (none in effect),
+    gate open.
+    """
+    return EkfParams(
+        log_process_std=jnp.log(jnp.array([0.2, 0.2, 0.5, 0.02])),
+        log_initial_std=jnp.log(jnp.array([0.1, 0.1, 0.1, 0.01])),
+        log_fallback_std=jnp.log(jnp.array([5.0, 5.0, 0.5, 0.2])),
+        log_floor=_log_rows(1e-6),
+        log_inflation=_log_rows(1.0),
+        gate=jnp.full((4,), GATE_OPEN, jnp.float32),
+    )
+
+
+def tuned_initial_params() -> EkfParams:
+    """The tuned EKF before fitting: the paper's noise plus gating at the chi-square(1)
+    99.9 % quantile and a floor per component (what an engineer would set by hand: a few
+    decimetres, 5 cm/s, half a degree), the starting point of
+    :mod:`jaxfuse.baselines.fit_ekf`."""
+    return paper_params()._replace(
+        log_floor=_log_rows([0.3, 0.3, 0.05, 0.01]),
+        gate=jnp.full((4,), CHI2_1DOF_999, jnp.float32),
+    )
+
+
+def symmetrize(matrix: chex.Array) -> chex.Array:
+    """(M + M^T) / 2 over the last two axes."""
+    return 0.5 * (matrix + jnp.swapaxes(matrix, -1, -2))
+
+
+def pd_solve(matrix: chex.Array, rhs: chex.Array) -> chex.Array:
+    """matrix^-1 rhs for a symmetric positive definite ``[n, n]`` matrix, via Cholesky."""
+    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(matrix, lower=True), rhs)
+
+
+def _wrap_heading(state: chex.Array) -> chex.Array:
+    return state.at[..., 3].set(physics.wrap_angle(state[..., 3]))
+
+
+def masked_update(
+    x_pred: chex.Array,
+    cov: chex.Array,
+    residual: chex.Array,
+    variance: chex.Array,
+    mask: chex.Array,
+) -> tuple[chex.Array, chex.Array]:
+    """Kalman update with H = I restricted to the components where ``mask`` is 1.
+
+    Rows of H where mask = 0 are zeroed and given unit noise, which equals removing those
+    rows (their gain columns are exactly zero). The covariance update is the Joseph form,
+    symmetrised. Heading is not wrapped here (the caller knows its state).
+
+    Args:
+      x_pred: ``[n]`` prior mean.
+      cov: ``[n, n]`` prior covariance.
+      residual: ``[n]`` innovation z - x_pred (finite everywhere).
+      variance: ``[n]`` measurement variances (> 0).
+      mask: ``[n]`` float in {0, 1}.
+
+    Returns:
+      (posterior mean ``[n]``, posterior covariance ``[n, n]``).
+    """
+    eye = jnp.eye(x_pred.shape[-1], dtype=cov.dtype)
+    h = eye * mask
+    r = jnp.diag(mask * variance + (1.0 - mask))
+    s = symmetrize(h @ cov @ h.T + r)
+    gain = pd_solve(s, h @ cov).T  # K = P H^T S^-1, S and P symmetric
+    x = x_pred + gain @ (mask * residual)
+    i_kh = eye - gain @ h
+    cov = symmetrize(i_kh @ cov @ i_kh.T + gain @ r @ gain.T)
+    return x, cov
+
+
+def measurement_variance(params: EkfParams, gnss: schema.GnssEpochs) -> chex.Array:
+    """sigma^2 of each component of one epoch, ``[4]``: fallback, inflation, floor."""
+    reported_ok = jnp.isfinite(gnss.std) & (gnss.std > 0)
+    std = jnp.where(reported_ok, gnss.std, jnp.exp(params.log_fallback_std))
+    row = jnp.clip(gnss.solution_type + 1, 0, NUM_TYPE_ROWS - 1)
+    inflation = jnp.exp(params.log_inflation[row])
+    floor = jnp.exp(params.log_floor[row])
+    return (inflation * std) ** 2 + floor**2
+
+
+def init_carry(params: EkfParams, initial_state: chex.Array) -> EkfCarry:
+    """The filter at ``initial_state`` ``[4]`` with covariance diag(initial_std^2)."""
+    return EkfCarry(
+        state=jnp.asarray(initial_state, jnp.float32),
+        covariance=jnp.diag(jnp.exp(2.0 * params.log_initial_std)),
+    )
+
+
+def predict(
+    params: EkfParams, carry: EkfCarry, frames: schema.SensorFrames
+) -> tuple[chex.Array, chex.Array]:
+    """R prediction steps from the carried state.
+
+    Args:
+      params: :class:`EkfParams`.
+      carry: the last update.
+      frames: one cycle's frames, arrays ``[R, ...]``.
+
+    Returns:
+      (predicted states ``[R, 4]``, covariance after the last step ``[4, 4]``).
+    """
+    u = schema.control_from_frames(frames)
+    predicted = physics.rollout(carry.state, u, frames.dt)
+    before = jnp.concatenate([carry.state[None], predicted[:-1]], axis=0)
+    jacobians = physics.motion_jacobian(before, u, frames.dt)
+    process = jnp.exp(2.0 * params.log_process_std)[None, :] * frames.dt[:, None]
+
+    def step(cov, xs):
+        f, q = xs
+        return f @ cov @ f.T + jnp.diag(q), None
+
+    cov, _ = jax.lax.scan(step, carry.covariance, (jacobians, process))
+    return predicted, symmetrize(cov)
+
+
+def update(
+    params: EkfParams,
+    x_pred: chex.Array,
+    cov: chex.Array,
+    gnss: schema.GnssEpochs,
+    gate_softness: float | None = None,
+) -> tuple[chex.Array, chex.Array, chex.Array]:
+    """The gated, masked full-state update with one epoch.
+
+    Args:
+      params: :class:`EkfParams`.
+      x_pred: ``[4]`` prior state.
+      cov: ``[4, 4]`` prior covariance.
+      gnss: one epoch (arrays without the ``N`` axis).
+      gate_softness: None for the hard gate; > 0 for the soft gate used while fitting.
+
+    Returns:
+      (posterior state ``[4]``, posterior covariance ``[4, 4]``, accepted ``[4]`` bool).
+    """
+    observed = gnss.available & jnp.isfinite(gnss.z)
+    z = jnp.where(observed, gnss.z, x_pred)  # before any arithmetic: no NaN in gradients
+    residual = physics.innovation(z, x_pred)
+    variance = measurement_variance(params, gnss)
+    nis = residual**2 / (jnp.diagonal(cov) + variance)
+    if gate_softness is None:
+        accepted = observed & (nis <= params.gate)
+    else:
+        weight = jax.nn.sigmoid((params.gate - nis) / gate_softness)
+        variance = variance / jnp.maximum(weight, _MIN_GATE_WEIGHT)
+        accepted = observed
+    x, cov = masked_update(x_pred, cov, residual, variance, accepted.astype(cov.dtype))
+    return _wrap_heading(x), cov, accepted
+
+
+def cycle(
+    params: EkfParams,
+    carry: EkfCarry,
+    inputs: schema.Cycles,
+    gate_softness: float | None = None,
+) -> tuple[EkfCarry, EkfOutputs]:
+    """One cycle (R predictions, one update) for one vehicle.
+
+    Args:
+      params: :class:`EkfParams`.
+      carry: :class:`EkfCarry`.
+      inputs: frames ``[R, ...]`` and one epoch (a ``CycleInputs``-like pair).
+      gate_softness: see :func:`update`.
+
+    Returns:
+      (next carry, :class:`EkfOutputs`).
+    """
+    predicted, cov = predict(params, carry, inputs.frames)
+    x, cov, accepted = update(params, predicted[-1], cov, inputs.gnss, gate_softness)
+    return EkfCarry(x, cov), EkfOutputs(predicted, x, cov, accepted)
+
+
+def run(
+    params: EkfParams,
+    carry: EkfCarry,
+    cycles: schema.Cycles,
+    gate_softness: float | None = None,
+) -> tuple[EkfCarry, EkfOutputs]:
+    """The EKF over N cycles of one vehicle, one ``lax.scan``.
+
+    Args:
+      params: :class:`EkfParams`.
+      carry: from :func:`init_carry`.
+      cycles: frames ``[N, R, ...]``, epochs ``[N, ...]``.
+      gate_softness: see :func:`update`.
+
+    Returns:
+      (final carry, :class:`EkfOutputs` with a leading ``[N]`` axis).
+    """
+    chex.assert_rank(cycles.frames.dt, 2)
+    body = functools.partial(cycle, params, gate_softness=gate_softness)
+    return jax.lax.scan(body, carry, cycles)
+
+
+def save_params(params: EkfParams, path: str, metadata: dict | None = None) -> None:
+    """Write params (and optional metadata) as JSON."""
+    record = {
+        "params": {k: np.asarray(v).tolist() for k, v in params._asdict().items()},
+        "metadata": metadata or {},
+    }
+    with open(path, "w") as f:
+        json.dump(record, f, indent=1)
+
+
+def load_params(path: str) -> EkfParams:
+    """Read params written by :func:`save_params`."""
+    with open(path) as f:
+        record = json.load(f)["params"]
+    return EkfParams(**{k: jnp.asarray(record[k], jnp.float32) for k in EkfParams._fields})
+
+
+def paper_method() -> Method:
+    """The paper's EKF as a :class:`jaxfuse.baselines.Method`."""
+    return Method("EKF (paper)", paper_params(), init_carry, run)
+
+
+def tuned_method(params: EkfParams) -> Method:
+    """The tuned EKF (fitted ``params``, hard gate) as a :class:`jaxfuse.baselines.Method`."""
+    return Method("EKF (tuned)", params, init_carry, run)

@@ -1,0 +1,160 @@
+"""Fit the tuned EKF's noise parameters by gradient descent on the training split.
+
+``python -m jaxfuse.baselines.fit_ekf --config configs/default.py --out PATH.json``
+
+The EKF is differentiable JAX, so its noise parameters are fitted like a network: Adam
+(optax, cosine-decayed rate) on the learned model's absolute loss (``eq:loss_abs``,
+:func:`jaxfuse.losses.absolute_loss` with ``config.loss.beta`` and ``huber_delta``) of the
+EKF's updates against the truth at each epoch, averaged over epochs and segments. The
+hard gate has no gradient, so fitting uses the soft gate of :mod:`jaxfuse.baselines.ekf`
+(``gate_softness``); evaluation uses the hard one. Fitted: the process noise, the fallback
+std, and the floor and inflation per solution type; the gate thresholds (chi-square(1)
+99.9 %) and the initial covariance stay fixed. Minibatches alternate between the
+train_long and train_short splits and are drawn from a seeded generator, so the fit is
+reproducible from the command. The result is JSON (:func:`ekf.save_params`) with the
+loss history in its metadata.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+
+from jaxfuse import losses, schema
+from jaxfuse.baselines import ekf, load_split
+
+FITTED = ("log_process_std", "log_fallback_std", "log_floor", "log_inflation")
+
+
+class FitSettings(NamedTuple):
+    """Fitting settings (CPU-sized: about a minute per hundred steps on 2 cores)."""
+
+    steps: int = 150
+    batch_size: int = 32
+    learning_rate: float = 0.05
+    gate_softness: float = 1.0
+    seed: int = 0
+
+
+def make_loss(loss_config: ml_collections.ConfigDict, gate_softness: float | None):
+    """``loss(params, drive) -> scalar``: mean absolute loss per epoch over a batch."""
+    beta = jnp.asarray(loss_config.beta, jnp.float32)
+
+    def one(params, initial_state, cycles, truth):
+        carry = ekf.init_carry(params, initial_state)
+        _, out = ekf.run(params, carry, cycles, gate_softness=gate_softness)
+        return losses.absolute_loss(out.updated, truth, beta, loss_config.huber_delta).mean()
+
+    def loss(params, drive):
+        cycles = schema.drive_cycles(drive)
+        truth = schema.epoch_truth(drive)
+        per_segment = jax.vmap(one, in_axes=(None, 0, 0, 0))(
+            params, drive.initial_state, cycles, truth
+        )
+        return per_segment.mean()
+
+    return loss
+
+
+def fit(
+    drives: Sequence[schema.Drive],
+    loss_config: ml_collections.ConfigDict,
+    settings: FitSettings,
+    initial: ekf.EkfParams | None = None,
+    log_every: int = 10,
+) -> tuple[ekf.EkfParams, list[tuple[int, float]]]:
+    """Adam on the soft-gated loss, minibatches alternating over ``drives``.
+
+    Args:
+      drives: batched drives (leading segment axis); each may have its own length.
+      loss_config: ``config.loss``.
+      settings: :class:`FitSettings`.
+      initial: starting params (default :func:`ekf.tuned_initial_params`).
+      log_every: record the mean loss every this many steps.
+
+    Returns:
+      (fitted params, [(step, mean soft-gated loss over the last ``log_every`` steps)]).
+    """
+    params = ekf.tuned_initial_params() if initial is None else initial
+    loss = make_loss(loss_config, settings.gate_softness)
+    # Cosine decay: minibatch losses are noisy (a tunnel or an outlier in one batch), and
+    # the decay lets the last steps settle instead of ending on one batch's kick.
+    optimizer = optax.adam(optax.cosine_decay_schedule(settings.learning_rate, settings.steps))
+    opt_state = optimizer.init(params)
+
+    @jax.jit
+    def step(params, opt_state, drive):
+        value, grads = jax.value_and_grad(loss)(params, drive)
+        grads = grads._replace(
+            **{f: jnp.zeros_like(g) for f, g in grads._asdict().items() if f not in FITTED}
+        )
+        updates, opt_state = optimizer.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, value
+
+    rng = np.random.default_rng(settings.seed)
+    history, running = [], []
+    for i in range(1, settings.steps + 1):
+        drive = drives[(i - 1) % len(drives)]
+        num_segments = drive.initial_state.shape[0]
+        pick = rng.choice(num_segments, min(settings.batch_size, num_segments), replace=False)
+        batch = jax.tree.map(lambda a, pick=pick: jnp.asarray(a[pick]), drive)
+        params, opt_state, value = step(params, opt_state, batch)
+        running.append(float(value))
+        if i % log_every == 0 or i == settings.steps:
+            history.append((i, float(np.mean(running))))
+            running = []
+    return params, history
+
+
+def main(argv):
+    """Fit on the training splits of ``--config`` and write ``--out``."""
+    del argv
+    config = FLAGS.config
+    settings = FitSettings(
+        steps=FLAGS.steps or config.baselines.ekf_fit_steps,
+        batch_size=FLAGS.batch_size,
+        learning_rate=FLAGS.learning_rate,
+        gate_softness=FLAGS.gate_softness, seed=FLAGS.seed,
+    )
+    start = time.time()
+    drives = [load_split(config.data, split, FLAGS.cache_dir, FLAGS.segments)
+              for split in ("train_long", "train_short")]
+    params, history = fit(drives, config.loss, settings)
+    for step_, value in history:
+        print(f"step {step_:4d}  loss {value:.4f}")
+    hard = jax.jit(make_loss(config.loss, None))
+    evaluation = drives[0]
+    before = float(hard(ekf.paper_params(), evaluation))
+    after = float(hard(params, evaluation))
+    print(f"hard-gate loss on train_long: paper {before:.4f}, tuned {after:.4f}")
+    metadata = {
+        "settings": settings._asdict(), "loss": history, "wall_s": time.time() - start,
+        "train_long_loss": {"paper": before, "tuned": after},
+    }
+    ekf.save_params(params, FLAGS.out, metadata)
+    print(f"wrote {FLAGS.out} after {metadata['wall_s']:.0f} s")
+
+
+if __name__ == "__main__":
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    FLAGS = flags.FLAGS
+    config_flags.DEFINE_config_file("config", None, "configs/default.py", lock_config=True)
+    flags.DEFINE_string("out", None, "output JSON")
+    flags.DEFINE_string("cache_dir", "data_cache", "dataset cache")
+    flags.DEFINE_integer("segments", None, "segments per split (None: all)")
+    flags.DEFINE_integer("steps", None, "Adam steps (default: config.baselines.ekf_fit_steps)")
+    flags.DEFINE_integer("batch_size", FitSettings().batch_size, "segments per step")
+    flags.DEFINE_float("learning_rate", FitSettings().learning_rate, "Adam learning rate")
+    flags.DEFINE_float("gate_softness", FitSettings().gate_softness, "soft-gate temperature")
+    flags.DEFINE_integer("seed", FitSettings().seed, "minibatch seed")
+    flags.mark_flags_as_required(["config", "out"])
+    app.run(main)
