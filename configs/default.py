@@ -26,6 +26,8 @@ def get_model_config() -> ml_collections.ConfigDict:
     m.dropout = 0.1
     # c of eq:inno: the innovation at which tanh starts to saturate (m, m, m/s, rad).
     m.innovation_scale = (5.0, 5.0, 1.0, 0.2)
+    # The receiver's fix latency in prediction steps (set from the data in get_config).
+    m.gnss_delay_steps = 0
     # sigmoid(-1) = 0.27: the untrained filter trusts GNSS a little, like a cautious EKF.
     m.gain_logit_init = -1.0
     # Fixed input divisors: typical magnitudes of each channel (schema order).
@@ -57,13 +59,22 @@ def get_train_config() -> ml_collections.ConfigDict:
     t.batch_size = 64
     # Stage 1: 5 s segments; stage 2: fine-tuning on 20 s segments (paper: 3000 + 600
     # epochs; here sized for ~20 minutes on 2 cores).
-    t.short_epochs = 6
-    t.long_epochs = 2
+    t.short_epochs = 40
+    t.long_epochs = 30
     t.log_every = 5
     t.checkpoint_every = 25
     t.keep_checkpoints = 3
     t.validation_segments = 32
     return t
+
+
+def get_baselines_config() -> ml_collections.ConfigDict:
+    """Fitting the tuned EKF and training Agrobot (jaxfuse.evaluate.prepare_baselines)."""
+    b = ml_collections.ConfigDict()
+    b.ekf_fit_steps = 150  # Adam steps on the EKF's noise parameters
+    b.agrobot_steps = 1500  # TCN steps at batch 64 (its code trains 3000 epochs)
+    b.agrobot_max_windows = 20000
+    return b
 
 
 def get_config() -> ml_collections.ConfigDict:
@@ -72,7 +83,14 @@ def get_config() -> ml_collections.ConfigDict:
     config.model = get_model_config()
     config.loss = get_loss_config()
     config.train = get_train_config()
+    config.baselines = get_baselines_config()
     from jaxfuse.sim.config import get_data_config
 
     config.data = get_data_config("default")
+    config.model.gnss_delay_steps = gnss_delay_steps(config.data)
     return config
+
+
+def gnss_delay_steps(data: ml_collections.ConfigDict) -> int:
+    """The simulated receiver's fix latency in prediction steps (80 ms -> 8 at 100 Hz)."""
+    return round(data.gnss.latency_s * data.imu_rate_hz)

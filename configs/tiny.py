@@ -21,7 +21,14 @@ def get_config():
     t.log_every = 1
     t.checkpoint_every = 2
     t.validation_segments = 4
+    b = config.baselines
+    b.ekf_fit_steps = 3
+    b.agrobot_steps = 5
+    b.agrobot_max_windows = 256
     from jaxfuse.sim.config import get_data_config
 
     config.data = get_data_config("tiny")
+    # Enough segments for two batches of 4 per stage plus 4 for validation.
+    config.data.train_short.num_segments = 8
+    config.data.train_long.num_segments = 12
     return config

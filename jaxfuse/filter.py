@@ -8,7 +8,10 @@ One cycle (Fig. 3 of the paper):
    (:func:`jaxfuse.physics.rollout`).
 3. MeasurementNet and the classifier read the epoch; FusionNet reads R_n, the last m
    motion features (a window carried across cycles, so any R works, also R < m), the
-   normalised innovation and its hidden state, and the gated update gives X_upd.
+   normalised innovation and its hidden state, and the gated update gives X_upd. A fix
+   with latency is compared with the prediction at its measurement time
+   (``model.gnss_delay_steps`` before the epoch) and its innovation corrects X_pred;
+   with no delay this is the paper's r = z - H X_pred.
 
 The outer recurrence is one ``lax.scan`` over cycles. R is static per compiled function
 (from shapes), so a model trained at 5 Hz (R = 20) runs unchanged at 2.5 Hz (R = 40) and
@@ -126,6 +129,7 @@ def cycle(
     """
     deterministic = dropout_rng is None
     frames, gnss = inputs.frames, inputs.gnss
+    schema.check_cycles(jax.tree.map(lambda a: a[None], schema.Cycles(frames, gnss)))
     num_steps = frames.dt.shape[-1]
 
     if deterministic:
@@ -145,10 +149,11 @@ def cycle(
     x_pred = predicted[-1]
     window = jnp.concatenate([carry.motion_window, q], axis=0)[-model.motion_window :]
 
+    x_measured = schema.state_at_fix(predicted, model.gnss_delay_steps)
     available = gnss.available
     observed = available & jnp.isfinite(gnss.z)
-    z = jnp.where(observed, gnss.z, x_pred)  # unobserved components: zero innovation
-    r = physics.innovation(z, x_pred)
+    z = jnp.where(observed, gnss.z, x_measured)  # unobserved components: zero innovation
+    r = physics.innovation(z, x_measured)
     c = jnp.asarray(model.innovation_scale, jnp.float32)
     r_tilde = physics.normalize_innovation(r, c)
 
@@ -208,9 +213,12 @@ def run(
     Returns:
       (the final carry, :class:`FilterOutputs` with a leading ``[N]`` axis).
     """
-    chex.assert_rank(cycles.frames.dt, 2)
-    chex.assert_shape(carry.state, (schema.STATE_DIM,))
-    num_cycles = cycles.frames.dt.shape[0]
+    num_cycles, _ = schema.check_cycles(cycles)
+    if cycles.frames.dt.ndim != 2 or carry.state.shape != (schema.STATE_DIM,):
+        raise ValueError(
+            f"run is for one vehicle (vmap it over vehicles): expected frames.dt [N, R] and "
+            f"carry.state [4], got {list(cycles.frames.dt.shape)} and {list(carry.state.shape)}"
+        )
     keys = None if dropout_rng is None else jax.random.split(dropout_rng, num_cycles)
 
     def body(carry, xs):

@@ -144,6 +144,7 @@ class FusionModel(nn.Module):
       fusion_encoder, fusion_lstm, fusion_decoder: FusionNet (decoder: its hidden widths).
       motion_window: m, how many motion features FusionNet reads (20).
       innovation_scale: ``(4,)`` c of ``eq:inno`` (m, m, m/s, rad).
+      gnss_delay_steps: the receiver's fix latency in prediction steps (static).
       gain_logit_init: initial o, so the untrained gain is sigmoid of it.
       dropout: rate in every MLP.
     """
@@ -160,6 +161,7 @@ class FusionModel(nn.Module):
     fusion_decoder: Sequence[int]
     motion_window: int
     innovation_scale: Sequence[float]
+    gnss_delay_steps: int
     gain_logit_init: float
     dropout: float
 
@@ -322,6 +324,7 @@ def make_model(config: ml_collections.ConfigDict) -> FusionModel:
         fusion_decoder=tuple(config.fusion_decoder),
         motion_window=config.motion_window,
         innovation_scale=tuple(config.innovation_scale),
+        gnss_delay_steps=config.gnss_delay_steps,
         gain_logit_init=config.gain_logit_init,
         dropout=config.dropout,
     )

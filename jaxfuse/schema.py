@@ -26,6 +26,11 @@ number of predictions per update (20 for 100 Hz / 5 Hz). A reader of asynchronou
 resamples onto this grid. ``initial_state`` is the truth one step before step 0, i.e. the
 state the filter starts from.
 
+A receiver's fix may describe the vehicle some time before its epoch's step (its
+latency). Filters take that delay in prediction steps as a static setting and compare the
+fix with their prediction at that earlier step (:func:`state_at_fix`); a reader that
+already moved fixes to their measurement times (comma2k19) gives a delay of 0.
+
 The control vector
 ------------------
 u = [v, a, omega] is read from the frames in exactly one place, :func:`control_from_frames`:
@@ -182,6 +187,56 @@ class Cycles(NamedTuple):
 
     frames: SensorFrames
     gnss: GnssEpochs
+
+
+def _expect_shape(name: str, array, expected: tuple[int | None, ...]) -> None:
+    """Raise a ValueError naming ``name`` unless ``array``'s trailing dims match."""
+    shape = tuple(np.shape(array))
+    tail = shape[len(shape) - len(expected) :] if len(shape) >= len(expected) else None
+    if tail is None or any(e is not None and e != a for e, a in zip(expected, tail, strict=True)):
+        want = "[..., " + ", ".join("*" if e is None else str(e) for e in expected) + "]"
+        raise ValueError(f"{name}: expected shape {want}, got {list(shape)}")
+
+
+def check_cycles(cycles: Cycles) -> tuple[int, int]:
+    """Check the shapes of a filter input; returns (N, R).
+
+    Works on traced values too (shapes are static), so filters call it at trace time.
+
+    Raises:
+      ValueError: naming the first field whose shape or dtype is wrong.
+    """
+    frames, gnss = cycles.frames, cycles.gnss
+    _expect_shape("frames.dt", frames.dt, (None, None))
+    n, r = np.shape(frames.dt)[-2:]
+    _expect_shape("frames.imu", frames.imu, (n, r, IMU_DIM))
+    _expect_shape("frames.chassis", frames.chassis, (n, r, CHASSIS_DIM))
+    _expect_shape("gnss.z", gnss.z, (n, STATE_DIM))
+    _expect_shape("gnss.std", gnss.std, (n, STATE_DIM))
+    for name in ("num_satellites", "dop", "solution_type", "available"):
+        _expect_shape(f"gnss.{name}", getattr(gnss, name), (n,))
+    for name, array in (("frames.imu", frames.imu), ("frames.chassis", frames.chassis),
+                        ("frames.dt", frames.dt), ("gnss.z", gnss.z), ("gnss.std", gnss.std)):
+        if not jnp.issubdtype(jnp.result_type(array), jnp.floating):
+            raise ValueError(f"{name}: expected a float array, got {jnp.result_type(array)}")
+    if not jnp.issubdtype(jnp.result_type(gnss.solution_type), jnp.integer):
+        raise ValueError(
+            f"gnss.solution_type: expected an integer array, got "
+            f"{jnp.result_type(gnss.solution_type)}"
+        )
+    if jnp.result_type(gnss.available) != jnp.bool_:
+        raise ValueError(f"gnss.available: expected a bool array, got "
+                         f"{jnp.result_type(gnss.available)}")
+    return n, r
+
+
+def state_at_fix(predicted: chex.Array, delay_steps: int) -> chex.Array:
+    """The predicted state when a delayed fix was measured: ``delay_steps`` (static)
+    prediction steps before the epoch's step. predicted: ``[..., R, 4]`` -> ``[..., 4]``."""
+    r = predicted.shape[-2]
+    if not 0 <= delay_steps < r:
+        raise ValueError(f"delay_steps: expected 0 <= delay < R = {r}, got {delay_steps}")
+    return predicted[..., r - 1 - delay_steps, :]
 
 
 def predictions_per_update(drive: Drive) -> int:

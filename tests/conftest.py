@@ -1,5 +1,15 @@
 """Shared fixtures: a tiny model, its parameters and synthetic cycles (no simulator)."""
 
+import os
+from pathlib import Path
+
+# Compiles dominate a CPU test run: share them between tests and the subprocesses that
+# tests start (train.py runs) through JAX's persistent cache. Set before jax is imported.
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax")
+)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -232,3 +232,21 @@ def test_method_runs_batched_like_the_single_vehicle_run(jitted_run):
     _, out = jitted_run(params, ekf.init_carry(params, one.initial_state), _cycles(one))
     np.testing.assert_allclose(est.updated[1], out.updated, atol=1e-5)
     np.testing.assert_allclose(est.predicted[1], out.predicted, atol=1e-5)
+
+
+def test_delayed_fix_innovation_uses_the_prediction_at_the_fix_time():
+    """A fix that lags by L steps is compared with the prediction L steps before the epoch
+    and its correction applied to the current state."""
+    drive = synthetic_drive(3, r=20, seed=2)
+    cycles = _cycles(drive)
+    params = ekf.paper_params()
+    carry = ekf.init_carry(params, jnp.asarray(drive.initial_state))
+    one = jax.tree.map(lambda a: a[0], cycles)
+    one = one._replace(gnss=one.gnss._replace(available=jnp.array(True)))
+    predicted, _ = ekf.predict(params, carry, one.frames)
+    lagged = predicted[20 - 1 - 8]
+    one = one._replace(gnss=one.gnss._replace(z=lagged))  # a perfect, 8-step-old fix
+    _, out = ekf.cycle(params, carry, one, delay_steps=8)
+    np.testing.assert_allclose(out.updated, predicted[-1], atol=1e-4)  # zero innovation
+    _, undelayed = ekf.cycle(params, carry, one)
+    assert np.abs(np.asarray(undelayed.updated - predicted[-1]))[:2].max() > 1e-3

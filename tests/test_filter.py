@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import synthetic_drive
+from conftest import synthetic_drive, tiny_model_config
 from jaxfuse import filter as jf
-from jaxfuse import physics, schema
+from jaxfuse import nets, physics, schema
 
 
 def _run(model, params, drive, jit=True):
@@ -204,3 +204,41 @@ def test_no_nan_from_garbage_gnss(model, params, drive):
     )
     _, out = _run(model, params, drive._replace(gnss=gnss))
     assert np.isfinite(out.updated).all() and np.isfinite(out.predicted).all()
+
+
+BAD_INPUTS = {
+    "imu channels": (lambda c: c._replace(frames=c.frames._replace(imu=c.frames.imu[..., :5])),
+                     r"frames\.imu: expected shape \[\.\.\., 10, 20, 6\]"),
+    "int chassis": (lambda c: c._replace(
+        frames=c.frames._replace(chassis=c.frames.chassis.astype(np.int32))),
+                    r"frames\.chassis: expected a float"),
+    "float flags": (lambda c: c._replace(
+        gnss=c.gnss._replace(available=c.gnss.available.astype(np.float32))),
+                    r"gnss\.available: expected a bool"),
+    "epoch count": (lambda c: c._replace(gnss=c.gnss._replace(z=c.gnss.z[:-1])),
+                    r"gnss\.z: expected shape \[\.\.\., 10, 4\]"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS.values(), ids=BAD_INPUTS.keys())
+def test_bad_inputs_are_refused_naming_the_field(model, params, drive, case):
+    corrupt, message = case
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    with pytest.raises(ValueError, match=message):
+        jf.run(model, params, carry, corrupt(schema.drive_cycles(drive)))
+
+
+def test_delayed_fix_is_compared_with_the_prediction_at_its_time(drive):
+    """With a fix latency of L steps the innovation is z - X_pred[R - 1 - L] and corrects
+    the current prediction (zero networks: gain 0.5)."""
+    config = tiny_model_config()
+    config.gnss_delay_steps = 8
+    model = nets.make_model(config)
+    params = jax.tree.map(jnp.zeros_like, jf.init_params(model, jax.random.key(0)))
+    _, out = _run(model, params, drive)
+    n = int(np.flatnonzero(drive.gnss.available)[0])
+    r = physics.innovation(drive.gnss.z[n], out.predicted[n, 20 - 1 - 8])
+    expected = physics.gated_update(out.predicted[n, -1], jnp.zeros(4), r)
+    np.testing.assert_allclose(out.updated[n], expected, atol=1e-4)
+    with pytest.raises(ValueError, match="delay_steps"):
+        schema.state_at_fix(out.predicted[0], 20)

@@ -237,6 +237,7 @@ def update(
     cov: chex.Array,
     gnss: schema.GnssEpochs,
     gate_softness: float | None = None,
+    x_measured: chex.Array | None = None,
 ) -> tuple[chex.Array, chex.Array, chex.Array]:
     """The gated, masked full-state update with one epoch.
 
@@ -246,13 +247,16 @@ def update(
       cov: ``[4, 4]`` prior covariance.
       gnss: one epoch (arrays without the ``N`` axis).
       gate_softness: None for the hard gate; > 0 for the soft gate used while fitting.
+      x_measured: the predicted state at the time the fix was measured (a delayed fix),
+        whose innovation corrects ``x_pred``; None for ``x_pred`` itself.
 
     Returns:
       (posterior state ``[4]``, posterior covariance ``[4, 4]``, accepted ``[4]`` bool).
     """
+    x_measured = x_pred if x_measured is None else x_measured
     observed = gnss.available & jnp.isfinite(gnss.z)
-    z = jnp.where(observed, gnss.z, x_pred)  # before any arithmetic: no NaN in gradients
-    residual = physics.innovation(z, x_pred)
+    z = jnp.where(observed, gnss.z, x_measured)  # before any arithmetic: no NaN in gradients
+    residual = physics.innovation(z, x_measured)
     variance = measurement_variance(params, gnss)
     nis = residual**2 / (jnp.diagonal(cov) + variance)
     if gate_softness is None:
@@ -270,6 +274,7 @@ def cycle(
     carry: EkfCarry,
     inputs: schema.Cycles,
     gate_softness: float | None = None,
+    delay_steps: int = 0,
 ) -> tuple[EkfCarry, EkfOutputs]:
     """One cycle (R predictions, one update) for one vehicle.
 
@@ -278,12 +283,19 @@ def cycle(
       carry: :class:`EkfCarry`.
       inputs: frames ``[R, ...]`` and one epoch (a ``CycleInputs``-like pair).
       gate_softness: see :func:`update`.
+      delay_steps: the receiver's fix latency in prediction steps (static, < R): the
+        innovation is taken against the prediction that many steps before the epoch and
+        corrects the current state (the usual delayed-measurement approximation, as
+        PX4's EKF2 does with its GPS delay).
 
     Returns:
       (next carry, :class:`EkfOutputs`).
     """
     predicted, cov = predict(params, carry, inputs.frames)
-    x, cov, accepted = update(params, predicted[-1], cov, inputs.gnss, gate_softness)
+    x_measured = schema.state_at_fix(predicted, delay_steps)
+    x, cov, accepted = update(
+        params, predicted[-1], cov, inputs.gnss, gate_softness, x_measured
+    )
     return EkfCarry(x, cov), EkfOutputs(predicted, x, cov, accepted)
 
 
@@ -292,6 +304,7 @@ def run(
     carry: EkfCarry,
     cycles: schema.Cycles,
     gate_softness: float | None = None,
+    delay_steps: int = 0,
 ) -> tuple[EkfCarry, EkfOutputs]:
     """The EKF over N cycles of one vehicle, one ``lax.scan``.
 
@@ -300,12 +313,15 @@ def run(
       carry: from :func:`init_carry`.
       cycles: frames ``[N, R, ...]``, epochs ``[N, ...]``.
       gate_softness: see :func:`update`.
+      delay_steps: see :func:`cycle`.
 
     Returns:
       (final carry, :class:`EkfOutputs` with a leading ``[N]`` axis).
     """
     chex.assert_rank(cycles.frames.dt, 2)
-    body = functools.partial(cycle, params, gate_softness=gate_softness)
+    body = functools.partial(
+        cycle, params, gate_softness=gate_softness, delay_steps=delay_steps
+    )
     return jax.lax.scan(body, carry, cycles)
 
 
@@ -331,6 +347,9 @@ def paper_method() -> Method:
     return Method("EKF (paper)", paper_params(), init_carry, run)
 
 
-def tuned_method(params: EkfParams) -> Method:
-    """The tuned EKF (fitted ``params``, hard gate) as a :class:`jaxfuse.baselines.Method`."""
-    return Method("EKF (tuned)", params, init_carry, run)
+def tuned_method(params: EkfParams, delay_steps: int = 0) -> Method:
+    """The tuned EKF (fitted ``params``, hard gate, fix latency compensated over
+    ``delay_steps``) as a :class:`jaxfuse.baselines.Method`."""
+    return Method(
+        "EKF (tuned)", params, init_carry, functools.partial(run, delay_steps=delay_steps)
+    )

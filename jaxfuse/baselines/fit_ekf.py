@@ -43,13 +43,18 @@ class FitSettings(NamedTuple):
     seed: int = 0
 
 
-def make_loss(loss_config: ml_collections.ConfigDict, gate_softness: float | None):
-    """``loss(params, drive) -> scalar``: mean absolute loss per epoch over a batch."""
+def make_loss(
+    loss_config: ml_collections.ConfigDict, gate_softness: float | None, delay_steps: int = 0
+):
+    """``loss(params, drive) -> scalar``: mean absolute loss per epoch over a batch
+    (``delay_steps``: the fix latency the filter compensates, see :func:`ekf.cycle`)."""
     beta = jnp.asarray(loss_config.beta, jnp.float32)
 
     def one(params, initial_state, cycles, truth):
         carry = ekf.init_carry(params, initial_state)
-        _, out = ekf.run(params, carry, cycles, gate_softness=gate_softness)
+        _, out = ekf.run(
+            params, carry, cycles, gate_softness=gate_softness, delay_steps=delay_steps
+        )
         return losses.absolute_loss(out.updated, truth, beta, loss_config.huber_delta).mean()
 
     def loss(params, drive):
@@ -69,6 +74,7 @@ def fit(
     settings: FitSettings,
     initial: ekf.EkfParams | None = None,
     log_every: int = 10,
+    delay_steps: int = 0,
 ) -> tuple[ekf.EkfParams, list[tuple[int, float]]]:
     """Adam on the soft-gated loss, minibatches alternating over ``drives``.
 
@@ -78,12 +84,13 @@ def fit(
       settings: :class:`FitSettings`.
       initial: starting params (default :func:`ekf.tuned_initial_params`).
       log_every: record the mean loss every this many steps.
+      delay_steps: the fix latency in prediction steps the filter compensates.
 
     Returns:
       (fitted params, [(step, mean soft-gated loss over the last ``log_every`` steps)]).
     """
     params = ekf.tuned_initial_params() if initial is None else initial
-    loss = make_loss(loss_config, settings.gate_softness)
+    loss = make_loss(loss_config, settings.gate_softness, delay_steps)
     # Cosine decay: minibatch losses are noisy (a tunnel or an outlier in one batch), and
     # the decay lets the last steps settle instead of ending on one batch's kick.
     optimizer = optax.adam(optax.cosine_decay_schedule(settings.learning_rate, settings.steps))
@@ -126,13 +133,13 @@ def main(argv):
     start = time.time()
     drives = [load_split(config.data, split, FLAGS.cache_dir, FLAGS.segments)
               for split in ("train_long", "train_short")]
-    params, history = fit(drives, config.loss, settings)
+    delay = config.model.gnss_delay_steps
+    params, history = fit(drives, config.loss, settings, delay_steps=delay)
     for step_, value in history:
         print(f"step {step_:4d}  loss {value:.4f}")
-    hard = jax.jit(make_loss(config.loss, None))
     evaluation = drives[0]
-    before = float(hard(ekf.paper_params(), evaluation))
-    after = float(hard(params, evaluation))
+    before = float(jax.jit(make_loss(config.loss, None))(ekf.paper_params(), evaluation))
+    after = float(jax.jit(make_loss(config.loss, None, delay))(params, evaluation))
     print(f"hard-gate loss on train_long: paper {before:.4f}, tuned {after:.4f}")
     metadata = {
         "settings": settings._asdict(), "loss": history, "wall_s": time.time() - start,

@@ -1,0 +1,166 @@
+"""Per-cycle latency of the filters (R predictions + 1 update), as an online localizer runs.
+
+    python benchmarks/latency.py [--config configs/paper.py] [--json PATH] [--quick]
+
+* streaming: one jitted ``step`` call per cycle from the host, each result ready
+  (``block_until_ready``) before the next call; batch 1.
+* scan: one jitted ``run`` over many cycles, time per cycle; batch 1.
+* batched: cycles per second for 1, 64 and 1024 vehicles at once (``vmap`` of the scan).
+
+Compile time is reported apart from the timed calls; figures are medians and 90th
+percentiles over repetitions. Model widths default to the paper's (``configs/paper.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from jaxfuse import filter as jf
+from jaxfuse import nets, schema
+
+
+def load_config(path: str):
+    spec = importlib.util.spec_from_file_location("config_module", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_model_config() if hasattr(module, "get_model_config") else (
+        module.get_config().model
+    )
+
+
+def synthetic_cycles(num_cycles: int, r: int, batch: int | None = None, seed: int = 0):
+    """Plausible inputs of the right shapes (values do not change the timing)."""
+    rng = np.random.default_rng(seed)
+    lead = () if batch is None else (batch,)
+    imu = rng.normal(0, 0.1, (*lead, num_cycles, r, schema.IMU_DIM)).astype(np.float32)
+    chassis = rng.normal(10, 1, (*lead, num_cycles, r, schema.CHASSIS_DIM)).astype(np.float32)
+    dt = np.full((*lead, num_cycles, r), 0.01, np.float32)
+    gnss = schema.GnssEpochs(
+        z=rng.normal(0, 1, (*lead, num_cycles, 4)).astype(np.float32),
+        std=np.ones((*lead, num_cycles, 4), np.float32),
+        num_satellites=np.full((*lead, num_cycles), 15.0, np.float32),
+        dop=np.ones((*lead, num_cycles), np.float32),
+        solution_type=np.full((*lead, num_cycles), 4, np.int32),
+        available=np.ones((*lead, num_cycles), bool),
+    )
+    return schema.Cycles(schema.SensorFrames(imu, chassis, dt), gnss)
+
+
+def _timed(fn, repeats: int) -> np.ndarray:
+    times = np.empty(repeats)
+    for i in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn())
+        times[i] = time.perf_counter() - start
+    return times
+
+
+def _row(method, mode, r, batch, per_cycle_s, compile_s):
+    return {
+        "method": method,
+        "mode": mode,
+        "R": r,
+        "batch": batch,
+        "ms_per_cycle_median": float(np.median(per_cycle_s) * 1e3),
+        "ms_per_cycle_p90": float(np.percentile(per_cycle_s, 90) * 1e3),
+        "compile_s": compile_s,
+    }
+
+
+def bench_learned(model, params, r: int, num_cycles: int, repeats: int, batches):
+    rows = []
+    cycles = synthetic_cycles(num_cycles, r)
+    carry = jf.init_carry(model, jnp.zeros(4))
+
+    step = jf.make_step(model)
+    one = jax.tree.map(lambda a: jnp.asarray(a[0]), jf.CycleInputs(cycles.frames, cycles.gnss))
+    start = time.perf_counter()
+    jax.block_until_ready(step(params, carry, one))
+    compile_s = time.perf_counter() - start
+
+    def streaming():
+        c = carry
+        for _ in range(num_cycles):
+            c, out = step(params, c, one)
+            out.updated.block_until_ready()
+        return c
+
+    per_cycle = _timed(streaming, repeats) / num_cycles
+    rows.append(_row("ours", "streaming", r, 1, per_cycle, compile_s))
+
+    run = jf.make_run(model)
+    cycles_j = jax.tree.map(jnp.asarray, cycles)
+    start = time.perf_counter()
+    jax.block_until_ready(run(params, carry, cycles_j))
+    compile_s = time.perf_counter() - start
+    per_cycle = _timed(lambda: run(params, carry, cycles_j), repeats) / num_cycles
+    rows.append(_row("ours", "scan", r, 1, per_cycle, compile_s))
+
+    for batch in batches:
+        batched = jax.tree.map(jnp.asarray, synthetic_cycles(num_cycles, r, batch))
+        carries = jf.init_carry(model, jnp.zeros((batch, 4)))
+        vrun = jax.jit(jax.vmap(lambda c, x: jf.run(model, params, c, x)))
+        start = time.perf_counter()
+        jax.block_until_ready(vrun(carries, batched))
+        compile_s = time.perf_counter() - start
+        per_call = _timed(lambda vrun=vrun, c=carries, b=batched: vrun(c, b), max(repeats // 4, 3))
+        row = _row("ours", "batched", r, batch, per_call / num_cycles, compile_s)
+        row["vehicle_cycles_per_s"] = float(batch * num_cycles / np.median(per_call))
+        rows.append(row)
+    return rows
+
+
+def environment() -> dict:
+    return {
+        "device": str(jax.devices()[0].device_kind),
+        "platform": jax.default_backend(),
+        "jax_version": jax.__version__,
+        "python": platform.python_version(),
+        "cpu_count": os.cpu_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=str(Path(__file__).parents[1] / "configs/paper.py"))
+    parser.add_argument("--json", default=None)
+    parser.add_argument("--quick", action="store_true", help="fewer repetitions and rates")
+    args = parser.parse_args()
+
+    model = nets.make_model(load_config(args.config))
+    params = jf.init_params(model, jax.random.key(0))
+    rates = (20,) if args.quick else (20, 40, 100)
+    repeats = 5 if args.quick else 20
+    rows = []
+    for r in rates:
+        batches = (1, 64) if args.quick else ((1, 64, 1024) if r == 20 else ())
+        rows += bench_learned(model, params, r, num_cycles=100, repeats=repeats, batches=batches)
+
+    env = environment()
+    print(json.dumps(env))
+    print(f"{'method':<10} {'mode':<10} {'R':>4} {'batch':>6} {'median ms':>10} {'p90 ms':>9} "
+          f"{'compile s':>10} {'veh-cycles/s':>13}")
+    for row in rows:
+        print(f"{row['method']:<10} {row['mode']:<10} {row['R']:>4} {row['batch']:>6} "
+              f"{row['ms_per_cycle_median']:>10.4f} {row['ms_per_cycle_p90']:>9.4f} "
+              f"{row['compile_s']:>10.2f} {row.get('vehicle_cycles_per_s', float('nan')):>13.0f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({**env, "results": rows}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,273 @@
+"""Evaluation: the paper's Table II, its figures and the update-rate ablation.
+
+    python -m jaxfuse.evaluate --checkpoint WORKDIR/best [--config configs/default.py]
+        --out DIR [--ekf_params PATH] [--agrobot DIR]
+
+Every method (GNSS, EKF (paper), EKF (tuned), Agrobot and the learned filter at 5, 2.5 and
+1 Hz, the last two running the model trained at 5 Hz) runs on the 20 s test set and on the
+long trip, each initialised from the truth one step before its first frame and seeing the
+same inputs; the learned filter never sees the truth after that. The report folder gets:
+
+* ``table.md`` and ``metrics.json``: Table II (position, speed, heading RMSE on both
+  sets), then median / p95 / max position error, longitudinal and lateral RMSE and a
+  per-environment breakdown for each method. ``metrics.json`` is
+  ``{"test": {METHOD: {"position_rmse_m": .., "speed_rmse_mps": .., "heading_rmse_rad":
+  .., "position_p95_m": .., ...}}, "trip": {...}}`` with ``null`` where a method has no
+  value (Agrobot's heading);
+* ``error_distribution.png``: stacked columns of the position and heading error
+  distribution per method on the test set (the paper's Fig. 6);
+* ``trip.png``: the trip's trajectory (truth, GNSS, EKF (tuned), ours) with zoomed panels
+  on its hardest stretches (Fig. 8), and ``trip_error.png``: position error over time
+  with the environments shaded.
+
+All numbers come from :func:`jaxfuse.metrics.compute_metrics` (RMSE over all frames of all
+segments). Tuned-EKF parameters and Agrobot weights are read from ``--ekf_params`` and
+``--agrobot``, by default from ``WORKDIR/baselines`` next to the checkpoint; a missing one
+is fitted or trained there first (:func:`prepare_baselines`).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import ml_collections
+
+from jaxfuse import filter as jf
+from jaxfuse import metrics, schema
+from jaxfuse.baselines import Method, agrobot, ekf, fit_ekf, gnss, run_method
+
+METHOD_LABELS = {
+    "gnss": "GNSS",
+    "ekf_paper": "EKF (paper)",
+    "ekf_tuned": "EKF (tuned)",
+    "agrobot": "Agrobot",
+    "ours_5hz": "Ours @ 5 Hz",
+    "ours_2.5hz": "Ours @ 2.5 Hz",
+    "ours_1hz": "Ours @ 1 Hz",
+}
+# Update-rate ablation: GNSS decimation factor of each learned-filter row (5 Hz data).
+RATE_FACTORS = {"ours_5hz": 1, "ours_2.5hz": 2, "ours_1hz": 5}
+TRIP_METHODS = ("gnss", "ekf_tuned", "ours_5hz")
+EKF_FILE = "ekf_tuned.json"
+AGROBOT_DIR = "agrobot"
+
+
+def learned_method(model, params) -> Method:
+    """The learned filter behind the baselines' interface."""
+    return Method(
+        name="ours",
+        params=params,
+        init_carry=lambda p, state: jf.init_carry(model, state),
+        run=lambda p, carry, cycles: jf.run(model, p, carry, cycles),
+    )
+
+
+def prepare_baselines(config: ml_collections.ConfigDict, directory: Path) -> tuple[Path, Path]:
+    """Fit the tuned EKF and train Agrobot on the training splits, unless ``directory``
+    already holds them; returns (EKF params path, Agrobot directory)."""
+    from jaxfuse.sim import datasets  # the simulator is the default data
+
+    directory.mkdir(parents=True, exist_ok=True)
+    ekf_path, agrobot_dir = directory / EKF_FILE, directory / AGROBOT_DIR
+    b = config.baselines
+    drives = None
+    if not ekf_path.exists() or not (agrobot_dir / agrobot.PARAMS_FILE).exists():
+        drives = [datasets.generate_split(config.data, s) for s in ("train_long", "train_short")]
+    if not ekf_path.exists():
+        start = time.perf_counter()
+        settings = fit_ekf.FitSettings(steps=b.ekf_fit_steps, seed=config.seed)
+        params, history = fit_ekf.fit(
+            drives, config.loss, settings, delay_steps=config.model.gnss_delay_steps
+        )
+        ekf.save_params(params, str(ekf_path), {"loss": history, "settings": settings._asdict(),
+                                                "wall_s": time.perf_counter() - start})
+        print(f"Fitted the tuned EKF in {time.perf_counter() - start:.0f} s -> {ekf_path}")
+    if not (agrobot_dir / agrobot.PARAMS_FILE).exists():
+        start = time.perf_counter()
+        settings = agrobot.TrainSettings(
+            steps=b.agrobot_steps, max_windows=b.agrobot_max_windows, seed=config.seed
+        )
+        inputs, targets = agrobot.training_windows(drives, settings.max_windows, settings.seed)
+        params, history = agrobot.train(inputs, targets, settings)
+        agrobot.save(params, str(agrobot_dir), {"loss": history, "settings": settings._asdict(),
+                                                "wall_s": time.perf_counter() - start})
+        print(f"Trained Agrobot in {time.perf_counter() - start:.0f} s -> {agrobot_dir}")
+    return ekf_path, agrobot_dir
+
+
+def baseline_methods(ekf_params_path: Path, agrobot_dir: Path, delay_steps: int):
+    """The baselines; the tuned EKF compensates the fix latency as the learned filter
+    does (``delay_steps``), the paper's EKF does not."""
+    return {
+        "gnss": gnss.method(),
+        "ekf_paper": ekf.paper_method(),
+        "ekf_tuned": ekf.tuned_method(ekf.load_params(str(ekf_params_path)), delay_steps),
+        "agrobot": agrobot.method(agrobot.load(str(agrobot_dir))),
+    }
+
+
+def run_all(methods: dict[str, Method], learned: Method, drive: schema.Drive):
+    """Estimates of every method on ``drive``: ``{key: (Estimates, drive it ran on)}``."""
+    results = {key: (run_method(m, drive), drive) for key, m in methods.items()}
+    for key, factor in RATE_FACTORS.items():
+        decimated = schema.decimate_gnss(drive, factor)
+        results[key] = (run_method(learned, decimated), decimated)
+    return results
+
+
+def metrics_of(results, methods: dict[str, Method]) -> dict[str, metrics.Metrics]:
+    return {
+        key: metrics.compute_metrics(est, drive, methods[key].has_heading if key in methods
+                                     else True)
+        for key, (est, drive) in results.items()
+    }
+
+
+def metrics_dict(m: metrics.Metrics) -> dict:
+    """The JSON form of :class:`jaxfuse.metrics.Metrics`, with units in the keys."""
+    out = {
+        "position_rmse_m": m.position_rmse,
+        "speed_rmse_mps": m.speed_rmse,
+        "heading_rmse_rad": m.heading_rmse,
+        "position_median_m": m.position_median,
+        "position_p95_m": m.position_p95,
+        "position_max_m": m.position_max,
+        "longitudinal_rmse_m": m.longitudinal_rmse,
+        "lateral_rmse_m": m.lateral_rmse,
+        "frames": m.num_frames,
+    }
+    if m.per_environment:
+        out["per_environment"] = {env: metrics_dict(e) for env, e in m.per_environment.items()}
+    return out
+
+
+def _cell(value: float | None, digits: int = 4) -> str:
+    return "—" if value is None else f"{value:.{digits}f}"
+
+
+def format_report(all_metrics: dict[str, dict[str, metrics.Metrics]]) -> str:
+    """Markdown: Table II over the data sets side by side, then details per data set."""
+    sets = list(all_metrics)
+    keys = [k for k in METHOD_LABELS if all(k in all_metrics[s] for s in sets)]
+    header = "| Method | " + " | ".join(
+        f"{s} position (m) | {s} speed (m/s) | {s} heading (rad)" for s in sets
+    ) + " |"
+    lines = ["## Table II: RMSE", "", header, "|---" * (1 + 3 * len(sets)) + "|"]
+    for k in keys:
+        cells = []
+        for s in sets:
+            m = all_metrics[s][k]
+            cells += [_cell(m.position_rmse), _cell(m.speed_rmse), _cell(m.heading_rmse)]
+        lines.append(f"| {METHOD_LABELS[k]} | " + " | ".join(cells) + " |")
+    for s in sets:
+        lines += ["", f"## {s}: position error statistics (m)", "",
+                  "| Method | median | p95 | max | longitudinal RMSE | lateral RMSE |",
+                  "|---|---|---|---|---|---|"]
+        for k in keys:
+            m = all_metrics[s][k]
+            lines.append(f"| {METHOD_LABELS[k]} | " + " | ".join(_cell(v, 3) for v in (
+                m.position_median, m.position_p95, m.position_max, m.longitudinal_rmse,
+                m.lateral_rmse)) + " |")
+        environments = list(all_metrics[s][keys[0]].per_environment)
+        lines += ["", f"## {s}: position RMSE per environment (m)", "",
+                  "| Method | " + " | ".join(environments) + " |",
+                  "|---" * (1 + len(environments)) + "|"]
+        for k in keys:
+            per = all_metrics[s][k].per_environment
+            lines.append(f"| {METHOD_LABELS[k]} | " + " | ".join(
+                _cell(per[e].position_rmse if e in per else None, 3) for e in environments
+            ) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(model, params, ekf_params_path: Path, agrobot_dir: Path,
+             datasets_: dict[str, schema.Drive]):
+    """Run every method on each named drive; returns (metrics, raw results)."""
+    methods = baseline_methods(ekf_params_path, agrobot_dir, model.gnss_delay_steps)
+    learned = learned_method(model, params)
+    all_metrics, all_results = {}, {}
+    for name, drive in datasets_.items():
+        results = run_all(methods, learned, drive)
+        all_results[name] = results
+        all_metrics[name] = metrics_of(results, methods)
+    return all_metrics, all_results
+
+
+def write_report(all_metrics, all_results, out_dir: Path, trip_name: str | None = "trip"):
+    """table.md, metrics.json and the figures into ``out_dir``; returns the table."""
+    from jaxfuse import plots  # matplotlib only when writing a report
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    table = format_report(all_metrics)
+    (out_dir / "table.md").write_text(table)
+    as_json = {s: {k: metrics_dict(m) for k, m in ms.items()} for s, ms in all_metrics.items()}
+    (out_dir / "metrics.json").write_text(json.dumps(as_json, indent=1))
+    first = next(iter(all_results))
+    plots.error_distribution(all_results[first], METHOD_LABELS,
+                             out_dir / "error_distribution.png")
+    if trip_name in all_results:
+        results = {k: all_results[trip_name][k] for k in TRIP_METHODS}
+        plots.trip(results, METHOD_LABELS, out_dir / "trip.png")
+        plots.error_over_time(results, METHOD_LABELS, out_dir / "trip_error.png")
+    return table
+
+
+def evaluate_and_report(config, model, params, out_dir: Path, baselines_dir: Path,
+                        cache_dir: Path, ekf_params_path: Path | None = None,
+                        agrobot_dir: Path | None = None):
+    """The simulator's test set and trip: Table II, metrics.json and the figures.
+
+    Tuned-EKF parameters and Agrobot weights default to ``baselines_dir`` (fitted and
+    trained there when missing)."""
+    from jaxfuse.sim import datasets
+
+    start = time.perf_counter()
+    if ekf_params_path is None or agrobot_dir is None:
+        default_ekf, default_agrobot = prepare_baselines(config, baselines_dir)
+        ekf_params_path = ekf_params_path or default_ekf
+        agrobot_dir = agrobot_dir or default_agrobot
+    data = {split: datasets.load_or_generate(config.data, split, str(cache_dir))
+            for split in ("test", "trip")}
+    all_metrics, all_results = evaluate(model, params, ekf_params_path, agrobot_dir, data)
+    table = write_report(all_metrics, all_results, Path(out_dir))
+    print(table)
+    print(f"Report written to {out_dir} in {time.perf_counter() - start:.0f} s.")
+    return all_metrics
+
+
+def _workdir_of(checkpoint: Path) -> Path:
+    return checkpoint.parent if checkpoint.name in ("best", "checkpoints") else checkpoint
+
+
+def main(argv):
+    del argv
+    from jaxfuse import training
+
+    config = FLAGS.config
+    checkpoint = Path(FLAGS.checkpoint).absolute()
+    workdir = _workdir_of(checkpoint)
+    model, params = training.restore_params(checkpoint, config)
+    baselines_dir = workdir / "baselines"
+    evaluate_and_report(
+        config, model, params, Path(FLAGS.out), baselines_dir, workdir / "data_cache",
+        ekf_params_path=Path(FLAGS.ekf_params) if FLAGS.ekf_params else None,
+        agrobot_dir=Path(FLAGS.agrobot) if FLAGS.agrobot else None,
+    )
+
+
+if __name__ == "__main__":
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    FLAGS = flags.FLAGS
+    config_flags.DEFINE_config_file(
+        "config", str(Path(__file__).parents[1] / "configs" / "default.py"), "Configuration."
+    )
+    flags.DEFINE_string("checkpoint", None, "WORKDIR/best or WORKDIR/checkpoints")
+    flags.DEFINE_string("out", None, "report folder")
+    flags.DEFINE_string("ekf_params", None, "tuned EKF JSON (default: WORKDIR/baselines)")
+    flags.DEFINE_string("agrobot", None, "Agrobot folder (default: WORKDIR/baselines)")
+    flags.mark_flags_as_required(["checkpoint", "out"])
+    app.run(main)

@@ -1,0 +1,345 @@
+"""Training: the train state and step, the paper's two-stage loop, checkpoints and sharding.
+
+* The train step is one jitted function over a batch of segments: the filter's scan runs
+  inside ``value_and_grad``, vmapped over the batch; no Python work per frame.
+* Two stages (Section IV): 5 s segments first (stable convergence, no exploding
+  gradients), then fine-tuning on 20 s segments. One AdamW (paper: initial rate 0.01) with
+  warm-up and cosine decay over both stages, and global-norm gradient clipping.
+* Data parallel over every local device: a 1-D ``jax.sharding.Mesh`` named ``data``, the
+  batch sharded along it, parameters and optimiser state replicated; XLA inserts the
+  gradient all-reduce. The same code runs on one CPU, on forced host devices
+  (``XLA_FLAGS=--xla_force_host_platform_device_count=N``) and on GPUs. For several hosts,
+  call ``jax.distributed.initialize()`` before :func:`train_and_evaluate` (each host then
+  sees the global mesh through ``jax.devices()``; the batch size must divide by the
+  device count) and feed each host its slice of the batch.
+* Everything a run does is a function of ``(config, step)``: the order of segments in an
+  epoch comes from ``(seed, stage, epoch)`` and the dropout key from ``(seed, step)``. So
+  a checkpoint holds parameters, optimiser state and the step (which is the data position
+  and the RNG state), and a run killed at any moment resumes from its last checkpoint to
+  the same result as an uninterrupted run.
+* Orbax ``CheckpointManager``s write ``WORKDIR/checkpoints`` (the latest few, for
+  resuming) and ``WORKDIR/best`` (the best by validation loss, for evaluation). Orbax
+  writes into a temporary directory and renames it when complete, so a save interrupted by
+  kill -9 is never mistaken for a checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import NamedTuple
+
+import chex
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import optax
+import orbax.checkpoint as ocp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm import tqdm
+
+from jaxfuse import filter as jf
+from jaxfuse import losses, nets, schema
+
+STAGES = (("short", "train_short", "short_epochs"), ("long", "train_long", "long_epochs"))
+
+
+class TrainState(NamedTuple):
+    """Parameters, optimiser state and the global step (the data position and RNG state)."""
+
+    step: chex.Array
+    params: chex.ArrayTree
+    opt_state: chex.ArrayTree
+
+
+class Plan(NamedTuple):
+    """Which stage, epoch and batch a global step trains on."""
+
+    stage: int
+    epoch: int
+    batch: int
+
+
+def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
+    """Global-norm clipping then AdamW with warm-up and cosine decay."""
+    schedule = optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=train_config.learning_rate,
+        warmup_steps=min(train_config.warmup_steps, max(total_steps - 1, 1)),
+        decay_steps=max(total_steps, 2),
+        end_value=train_config.learning_rate * 1e-2,
+    )
+    return optax.chain(
+        optax.clip_by_global_norm(train_config.grad_clip_norm),
+        optax.adamw(schedule, weight_decay=train_config.weight_decay),
+    )
+
+
+def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=None):
+    """:class:`jaxfuse.losses.LossTerms` of the filter on one segment."""
+    carry = jf.init_carry(model, drive.initial_state)
+    _, out = jf.run(model, params, carry, schema.drive_cycles(drive), dropout_rng)
+    return losses.total_loss(out.predicted, out.updated, out.validity_logits, drive, loss_config)
+
+
+def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None):
+    """Mean :class:`LossTerms` over a batch of segments (leading axis)."""
+    size = batch.truth.shape[0]
+    keys = None if dropout_rng is None else jax.random.split(dropout_rng, size)
+    terms = jax.vmap(
+        lambda drive, key: segment_loss(model, params, drive, loss_config, key)
+    )(batch, keys)
+    return jax.tree.map(jnp.mean, terms)
+
+
+def make_train_step(model, optimizer, loss_config, seed: int):
+    """``train_step(state, batch) -> (state, LossTerms)``, jitted; dropout on."""
+
+    def train_step(state: TrainState, batch: schema.Drive):
+        rng = jax.random.fold_in(jax.random.key(seed), state.step)
+
+        def loss_fn(params):
+            terms = batch_loss(model, params, batch, loss_config, rng)
+            return terms.total, terms
+
+        grads, terms = jax.grad(loss_fn, has_aux=True)(state.params)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        return TrainState(state.step + 1, params, opt_state), terms
+
+    return jax.jit(train_step, donate_argnums=0)
+
+
+def make_eval_loss(model, loss_config):
+    """``eval_loss(params, batch) -> LossTerms``, jitted; dropout off."""
+    return jax.jit(lambda params, batch: batch_loss(model, params, batch, loss_config))
+
+
+def data_mesh(devices=None) -> Mesh:
+    """A 1-D mesh, axis ``data``, over ``devices`` (default: every device)."""
+    return Mesh(np.array(jax.devices() if devices is None else devices), ("data",))
+
+
+def shard_batch(batch: schema.Drive, mesh: Mesh) -> schema.Drive:
+    """Place a batch split along its leading axis over the mesh."""
+    return jax.device_put(batch, NamedSharding(mesh, PartitionSpec("data")))
+
+
+def replicate(tree, mesh: Mesh):
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+def steps_per_epoch(num_segments: int, batch_size: int) -> int:
+    return num_segments // batch_size
+
+
+def plan_of(step: int, stage_steps: tuple[int, int], stage_epochs: tuple[int, int]) -> Plan:
+    """The stage, epoch and batch a global step trains on."""
+    for stage, (per_epoch, epochs) in enumerate(zip(stage_steps, stage_epochs, strict=True)):
+        if step < per_epoch * epochs:
+            return Plan(stage, step // per_epoch, step % per_epoch)
+        step -= per_epoch * epochs
+    raise ValueError(f"step {step} is past the end of training")
+
+
+def epoch_order(seed: int, stage: int, epoch: int, num_segments: int) -> np.ndarray:
+    """The shuffled order of segments in an epoch: a pure function of its arguments."""
+    return np.random.default_rng([seed, stage, epoch]).permutation(num_segments)
+
+
+class TrainingData(NamedTuple):
+    """Segments in memory (numpy, leading axis) for the two stages, and validation."""
+
+    stages: tuple[schema.Drive, schema.Drive]
+    validation: schema.Drive
+
+
+def load_training_data(config: ml_collections.ConfigDict) -> TrainingData:
+    """Generate the training splits (deterministic from ``config.data.seed``).
+
+    The last ``config.train.validation_segments`` 20 s segments are held out for
+    validation (the test split is never seen in training).
+    """
+    from jaxfuse.sim import datasets
+
+    short = datasets.generate_split(config.data, "train_short")
+    long_ = datasets.generate_split(config.data, "train_long")
+    num_val = config.train.validation_segments
+    if num_val >= long_.truth.shape[0]:
+        raise ValueError(
+            f"config.train.validation_segments: expected fewer than the "
+            f"{long_.truth.shape[0]} train_long segments, got {num_val}"
+        )
+    train_long = jax.tree.map(lambda a: a[:-num_val], long_)
+    validation = jax.tree.map(lambda a: a[-num_val:], long_)
+    return TrainingData((short, train_long), validation)
+
+
+def _checkpoint_managers(workdir: Path, config):
+    options = ocp.CheckpointManagerOptions(max_to_keep=config.train.keep_checkpoints, create=True)
+    best_options = ocp.CheckpointManagerOptions(
+        max_to_keep=1,
+        create=True,
+        best_fn=lambda metrics: metrics["validation_loss"],
+        best_mode="min",
+    )
+    return (
+        ocp.CheckpointManager(workdir / "checkpoints", options=options),
+        ocp.CheckpointManager(workdir / "best", options=best_options),
+    )
+
+
+def _save(manager, step: int, state: TrainState, meta: dict, metrics=None):
+    manager.save(
+        step,
+        args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+        metrics=metrics,
+    )
+
+
+def restore_params(checkpoint_dir: str | Path, config) -> tuple[nets.FusionModel, chex.ArrayTree]:
+    """The model and parameters of the latest checkpoint in ``checkpoint_dir`` (a
+    ``WORKDIR/best`` or ``WORKDIR/checkpoints`` folder), for evaluation or streaming."""
+    model = nets.make_model(config.model)
+    abstract = jax.eval_shape(lambda: jf.init_params(model, jax.random.key(0)))
+    with ocp.CheckpointManager(Path(checkpoint_dir).absolute()) as manager:
+        step = manager.latest_step()
+        if step is None:
+            raise FileNotFoundError(f"checkpoint_dir: no checkpoint in {checkpoint_dir}")
+        restored = manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.PyTreeRestore(
+                    item={"params": abstract}, partial_restore=True
+                )
+            ),
+        )
+    return model, restored.state["params"]
+
+
+class MetricsWriter:
+    """One JSON object per logged step in ``metrics.jsonl``, and TensorBoard events."""
+
+    def __init__(self, workdir: Path):
+        from tensorboardX import SummaryWriter
+
+        self._jsonl = (workdir / "metrics.jsonl").open("a")
+        self._tb = SummaryWriter(str(workdir / "tensorboard"))
+
+    def write(self, step: int, scalars: dict[str, float]):
+        self._jsonl.write(json.dumps({"step": step, **scalars}) + "\n")
+        self._jsonl.flush()
+        for name, value in scalars.items():
+            self._tb.add_scalar(name, value, step)
+
+    def close(self):
+        self._jsonl.close()
+        self._tb.close()
+
+
+def train(config: ml_collections.ConfigDict, workdir: str | Path, data: TrainingData | None = None,
+          stop_after: int | None = None) -> tuple[nets.FusionModel, TrainState]:
+    """Train (or resume) the learned filter; returns the model and the final state.
+
+    Args:
+      config: the full configuration (``configs/*.py``).
+      workdir: where ``checkpoints/``, ``best/``, ``metrics.jsonl`` and ``tensorboard/``
+        go; a run finding checkpoints there resumes from the latest.
+      data: training data (generated from ``config.data`` if None).
+      stop_after: stop after this global step (a resumable partial run, for tests).
+    """
+    workdir = Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    data = data or load_training_data(config)
+    tc = config.train
+    mesh = data_mesh()
+    if tc.batch_size % mesh.size:
+        raise ValueError(
+            f"config.train.batch_size: expected a multiple of the {mesh.size} devices, "
+            f"got {tc.batch_size}"
+        )
+    stage_steps = tuple(steps_per_epoch(d.truth.shape[0], tc.batch_size) for d in data.stages)
+    stage_epochs = tuple(tc[key] for _, _, key in STAGES)
+    if min(stage_steps) == 0:
+        raise ValueError(
+            f"config.train.batch_size: {tc.batch_size} is larger than a training split "
+            f"({[d.truth.shape[0] for d in data.stages]} segments)"
+        )
+    total_steps = sum(s * e for s, e in zip(stage_steps, stage_epochs, strict=True))
+
+    model = nets.make_model(config.model)
+    optimizer = make_optimizer(tc, total_steps)
+    params = jf.init_params(model, jax.random.key(config.seed))
+    state = TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params))
+    latest, best = _checkpoint_managers(workdir, config)
+    if latest.latest_step() is not None:
+        state = latest.restore(
+            latest.latest_step(),
+            args=ocp.args.Composite(state=ocp.args.StandardRestore(state)),
+        ).state
+        print(f"Resumed from {workdir / 'checkpoints'} at step {int(state.step)}.")
+    state = replicate(state, mesh)
+
+    train_step = make_train_step(model, optimizer, config.loss, config.seed)
+    eval_loss = make_eval_loss(model, config.loss)
+    validation = shard_batch(data.validation, mesh)
+    writer = MetricsWriter(workdir)
+    end = total_steps if stop_after is None else min(stop_after, total_steps)
+    first = int(state.step)
+    bar = tqdm(total=total_steps, initial=first, desc="train", unit="step", dynamic_ncols=True)
+    started, order_key, order = time.perf_counter(), None, None
+    for step in range(first, end):
+        plan = plan_of(step, stage_steps, stage_epochs)
+        if order_key != (plan.stage, plan.epoch):
+            order_key = (plan.stage, plan.epoch)
+            order = epoch_order(
+                config.seed, plan.stage, plan.epoch, data.stages[plan.stage].truth.shape[0]
+            )
+        rows = order[plan.batch * tc.batch_size : (plan.batch + 1) * tc.batch_size]
+        segments = data.stages[plan.stage]
+        batch = shard_batch(jax.tree.map(lambda a, rows=rows: a[rows], segments), mesh)
+        state, terms = train_step(state, batch)
+        done = step + 1
+        if done % tc.log_every == 0 or done == end:
+            scalars = {k: float(v) for k, v in terms._asdict().items()}
+            scalars = {"loss": scalars.pop("total"), **scalars, "stage": plan.stage}
+            rate = (done - first) / (time.perf_counter() - started)
+            scalars["steps_per_s"] = rate
+            writer.write(done, scalars)
+            bar.set_postfix(stage=STAGES[plan.stage][0], loss=f"{scalars['loss']:.4g}",
+                            rel=f"{scalars['relative']:.3g}", val=f"{scalars['validity']:.3g}",
+                            abs=f"{scalars['absolute']:.3g}")
+        if done % tc.checkpoint_every == 0 or done == total_steps:
+            meta = {"step": done, "stage": plan.stage, "epoch": plan.epoch}
+            _save(latest, done, state, meta)
+            val = float(eval_loss(state.params, validation).total)
+            _save(best, done, state, meta, metrics={"validation_loss": val})
+            writer.write(done, {"validation_loss": val})
+        bar.update(1)
+    bar.close()
+    latest.wait_until_finished()
+    best.wait_until_finished()
+    latest.close()
+    best.close()
+    writer.close()
+    if int(state.step) == total_steps:
+        elapsed = time.perf_counter() - started
+        print(f"Trained {total_steps} steps ({stage_steps[0]} x {stage_epochs[0]} on 5 s "
+              f"segments, {stage_steps[1]} x {stage_epochs[1]} on 20 s) in "
+              f"{elapsed:.0f} s this run.")
+    return model, state
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path):
+    """``python train.py``: train (or resume), then evaluate on the test set and the trip
+    and print the comparison with the baselines; the report goes to ``WORKDIR/report``."""
+    from jaxfuse import evaluate
+
+    train(config, workdir)
+    workdir = Path(workdir).absolute()
+    model, params = restore_params(workdir / "best", config)
+    evaluate.evaluate_and_report(
+        config, model, params, workdir / "report", workdir / "baselines", workdir / "data_cache"
+    )

@@ -1,0 +1,64 @@
+"""Evaluation: the report's shape, and the whole main job end to end on tiny data."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from jaxfuse import evaluate, metrics
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _metrics(position, heading):
+    return metrics.Metrics(position, 0.1, heading, 0.5, 2.0, 3.0, 0.4, 0.3, 100, {})
+
+
+def test_metrics_json_has_units_and_null_heading():
+    row = evaluate.metrics_dict(_metrics(1.0, None))
+    assert row["position_rmse_m"] == 1.0
+    assert row["heading_rmse_rad"] is None
+    assert {"speed_rmse_mps", "position_p95_m", "lateral_rmse_m"} <= row.keys()
+
+
+def test_table_places_each_method_in_paper_order_with_a_dash_for_no_heading():
+    env = {"open_sky": _metrics(0.2, 0.01)}
+    per_set = {
+        key: _metrics(float(i), None if key == "agrobot" else 0.01)._replace(per_environment=env)
+        for i, key in enumerate(evaluate.METHOD_LABELS)
+    }
+    table = evaluate.format_report({"test": per_set, "trip": per_set})
+    rows = [line for line in table.splitlines() if line.startswith("| ")]
+    assert [r.split(" | ")[0][2:] for r in rows[1:8]] == list(evaluate.METHOD_LABELS.values())
+    agrobot = next(r for r in rows if r.startswith("| Agrobot"))
+    assert agrobot.count("—") == 2  # heading on both sets
+
+
+@pytest.fixture(scope="module")
+def main_job(tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("main_job")
+    result = subprocess.run(
+        [sys.executable, "train.py", "--config", "configs/tiny.py", f"--workdir={workdir}"],
+        cwd=REPO, capture_output=True, text=True, timeout=900,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    return workdir, result.stdout
+
+
+def test_main_job_trains_evaluates_and_writes_the_report(main_job):
+    workdir, stdout = main_job
+    report = workdir / "report"
+    assert "Table II" in stdout and "Ours @ 5 Hz" in stdout
+    data = json.loads((report / "metrics.json").read_text())
+    assert set(data) == {"test", "trip"}
+    for split in data.values():
+        assert set(split) == set(evaluate.METHOD_LABELS)
+        assert split["agrobot"]["heading_rmse_rad"] is None
+        for row in split.values():
+            assert row["position_rmse_m"] >= 0 and row["speed_rmse_mps"] >= 0
+    assert data["test"]["gnss"]["position_rmse_m"] != data["test"]["ours_5hz"]["position_rmse_m"]
+    for name in ("error_distribution.png", "trip.png", "trip_error.png"):
+        assert (report / name).stat().st_size > 10_000
+    assert (report / "table.md").read_text().count("Ours @") >= 3

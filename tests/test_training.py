@@ -1,0 +1,151 @@
+"""Training: it learns, resumes exactly (also after kill -9), and shards over devices."""
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from configs import tiny
+from conftest import synthetic_drive
+from jaxfuse import training
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _synthetic_data():
+    short = synthetic_drive(25, batch=16, seed=1)
+    long_ = synthetic_drive(100, batch=12, seed=2)
+    return training.TrainingData(
+        (short, jax.tree.map(lambda a: a[:8], long_)), jax.tree.map(lambda a: a[8:], long_)
+    )
+
+
+@pytest.fixture(scope="module")
+def data():
+    return _synthetic_data()
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(data, tmp_path_factory):
+    workdir = tmp_path_factory.mktemp("uninterrupted")
+    _, state = training.train(tiny.get_config(), workdir, data=data)
+    return workdir, state
+
+
+def _params_equal(a, b):
+    return all(
+        np.array_equal(np.asarray(x), np.asarray(y))
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
+    )
+
+
+def test_training_reduces_the_loss_and_logs_metrics(uninterrupted):
+    workdir, state = uninterrupted
+    rows = [eval(line, {"NaN": float("nan")}) for line in (workdir / "metrics.jsonl").open()]
+    losses = [r["loss"] for r in rows if "loss" in r and r["stage"] == 0]
+    assert losses[-1] < losses[0]
+    assert all({"step", "loss"} <= r.keys() for r in rows if "loss" in r)
+    assert any("validation_loss" in r for r in rows)
+    assert list((workdir / "tensorboard").glob("events.out.tfevents.*"))
+    assert int(state.step) == 6
+
+
+def test_resume_equals_uninterrupted_run(data, uninterrupted, tmp_path):
+    config = tiny.get_config()
+    training.train(config, tmp_path, data=data, stop_after=3)  # checkpoints at step 2
+    _, resumed = training.train(config, tmp_path, data=data)
+    assert _params_equal(resumed.params, uninterrupted[1].params)
+
+
+def test_restored_checkpoint_serves_the_filter(uninterrupted, data):
+    workdir, state = uninterrupted
+    model, params = training.restore_params(workdir / "checkpoints", tiny.get_config())
+    assert _params_equal(params, state.params)
+    from jaxfuse import filter as jf
+    from jaxfuse import schema
+
+    drive = jax.tree.map(lambda a: a[0], data.validation)
+    carry = jf.init_carry(model, drive.initial_state)
+    _, out = jf.make_run(model)(params, carry, schema.drive_cycles(drive))
+    assert np.isfinite(out.updated).all()
+
+
+def test_bad_batch_size_is_refused_with_the_field_named(data, tmp_path):
+    config = tiny.get_config()
+    config.train.batch_size = 1000
+    with pytest.raises(ValueError, match=r"config\.train\.batch_size"):
+        training.train(config, tmp_path, data=data)
+
+
+_MULTI_DEVICE = textwrap.dedent(
+    """
+    import jax, numpy as np, sys
+    sys.path.insert(0, "tests")
+    from configs import tiny
+    from conftest import synthetic_drive
+    from jaxfuse import filter as jf, nets, training
+    config = tiny.get_config()
+    model = nets.make_model(config.model)
+    optimizer = training.make_optimizer(config.train, 10)
+    batch = synthetic_drive(10, batch=4, seed=5)
+    results = []
+    for n in (1, 2, 4):
+        mesh = training.data_mesh(jax.devices()[:n])
+        params = jf.init_params(model, jax.random.key(0))
+        state = training.replicate(
+            training.TrainState(np.int32(0), params, optimizer.init(params)), mesh)
+        step = training.make_train_step(model, optimizer, config.loss, 0)
+        losses = []
+        for _ in range(3):
+            state, terms = step(state, training.shard_batch(batch, mesh))
+            losses.append(float(terms.total))
+        results.append(losses)
+    print(results)
+    """
+)
+
+
+def test_data_parallel_loss_equals_single_device():
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    out = subprocess.run(
+        [sys.executable, "-c", _MULTI_DEVICE], cwd=REPO, env=env, capture_output=True,
+        text=True, check=True, timeout=600,
+    )
+    one, two, four = eval(out.stdout.strip().splitlines()[-1])
+    np.testing.assert_allclose(two, one, rtol=1e-4)
+    np.testing.assert_allclose(four, one, rtol=1e-4)
+    assert one[-1] < one[0]
+
+
+def test_kill_minus_nine_then_resume_matches_uninterrupted(tmp_path):
+    """train.py killed with SIGKILL after its first checkpoint resumes to the same final
+    parameters as a run that was never interrupted."""
+    command = [sys.executable, "train.py", "--config", "configs/tiny.py", "--noevaluate"]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen([*command, f"--workdir={killed}"], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while not list((killed / "checkpoints").glob("[0-9]*")) and time.time() < deadline:
+        if proc.poll() is not None:
+            break
+        time.sleep(0.05)
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    subprocess.run([*command, f"--workdir={killed}"], cwd=REPO, env=env, check=True,
+                   capture_output=True, timeout=600)
+    clean = tmp_path / "clean"
+    subprocess.run([*command, f"--workdir={clean}"], cwd=REPO, env=env, check=True,
+                   capture_output=True, timeout=600)
+    config = tiny.get_config()
+    _, resumed = training.restore_params(killed / "checkpoints", config)
+    _, reference = training.restore_params(clean / "checkpoints", config)
+    assert _params_equal(resumed, reference)
