@@ -9,7 +9,7 @@ Run it again with the same --workdir to resume from the last checkpoint.
 
 from pathlib import Path
 
-from absl import app, flags
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 from jaxfuse import training
@@ -23,6 +23,7 @@ _EVALUATE = flags.DEFINE_bool("evaluate", True, "Evaluate against the baselines 
 
 def main(argv):
     del argv
+    logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO
     if _EVALUATE.value:
         training.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     else:

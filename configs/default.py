@@ -46,6 +46,9 @@ def get_loss_config() -> ml_collections.ConfigDict:
     loss.relative_weight = 1.0
     loss.validity_weight = 1.0
     loss.absolute_weight = 1.0
+    # Not in the paper: cross entropy of the gain against the validity labels (see
+    # jaxfuse.losses.gain_validity_loss); without it the gains collapse to a constant.
+    loss.gain_weight = 1.0
     return loss
 
 

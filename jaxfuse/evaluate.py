@@ -2,6 +2,7 @@
 
     python -m jaxfuse.evaluate --checkpoint WORKDIR/best [--config configs/default.py]
         --out DIR [--ekf_params PATH] [--agrobot DIR]
+        [--comma2k19 SEGMENT_DIR] [--drive LOG_DIR]
 
 Every method (GNSS, EKF (paper), EKF (tuned), Agrobot and the learned filter at 5, 2.5 and
 1 Hz, the last two running the model trained at 5 Hz) runs on the 20 s test set and on the
@@ -20,6 +21,13 @@ same inputs; the learned filter never sees the truth after that. The report fold
   on its hardest stretches (Fig. 8), and ``trip_error.png``: position error over time
   with the environments shaded.
 
+With ``--comma2k19`` (a comma2k19 segment folder) or ``--drive`` (a log in the open format
+of :mod:`jaxfuse.io.logformat`) the same methods run on that real drive instead, as one
+whole drive (split ``comma2k19`` or ``drive``) and cut into 20 s windows each initialised
+from the truth (``comma2k19_20s`` / ``drive_20s``). Those readers place fixes at their
+measurement times (comma2k19: latency estimated and removed), so the filters run there
+with no fix delay. The simulator-trained model runs as it is, without fine-tuning.
+
 All numbers come from :func:`jaxfuse.metrics.compute_metrics` (RMSE over all frames of all
 segments). Tuned-EKF parameters and Agrobot weights are read from ``--ekf_params`` and
 ``--agrobot``, by default from ``WORKDIR/baselines`` next to the checkpoint; a missing one
@@ -32,7 +40,9 @@ import json
 import time
 from pathlib import Path
 
+import jax
 import ml_collections
+import numpy as np
 
 from jaxfuse import filter as jf
 from jaxfuse import metrics, schema
@@ -209,8 +219,9 @@ def write_report(all_metrics, all_results, out_dir: Path, trip_name: str | None 
                              out_dir / "error_distribution.png")
     if trip_name in all_results:
         results = {k: all_results[trip_name][k] for k in TRIP_METHODS}
-        plots.trip(results, METHOD_LABELS, out_dir / "trip.png")
-        plots.error_over_time(results, METHOD_LABELS, out_dir / "trip_error.png")
+        plots.trip(results, METHOD_LABELS, out_dir / "trip.png", title=trip_name)
+        plots.error_over_time(results, METHOD_LABELS, out_dir / "trip_error.png",
+                              title=trip_name)
     return table
 
 
@@ -237,19 +248,58 @@ def evaluate_and_report(config, model, params, out_dir: Path, baselines_dir: Pat
     return all_metrics
 
 
+WINDOW_S = 20.0
+
+
+def evaluate_real_drive(config, model, params, drive: schema.Drive, name: str, out_dir: Path,
+                        ekf_params_path: Path, agrobot_dir: Path):
+    """A real drive (no batch axis), whole and in 20 s windows: the report of
+    :func:`evaluate_and_report` under the split names ``name`` and ``name + "_20s"``."""
+    start = time.perf_counter()
+    model = model.clone(gnss_delay_steps=0)  # the readers already removed the latency
+    whole = jax.tree.map(lambda a: np.asarray(a)[None], drive)
+    dt = float(np.median(drive.frames.dt))
+    window = round(WINDOW_S / dt)
+    r = schema.predictions_per_update(drive)
+    data = {name: whole, f"{name}_20s": schema.split_windows(drive, window - window % r)}
+    all_metrics, all_results = evaluate(model, params, ekf_params_path, agrobot_dir, data)
+    table = write_report(all_metrics, all_results, Path(out_dir), trip_name=name)
+    print(table)
+    print(f"Report written to {out_dir} in {time.perf_counter() - start:.0f} s.")
+    return all_metrics
+
+
 def _workdir_of(checkpoint: Path) -> Path:
     return checkpoint.parent if checkpoint.name in ("best", "checkpoints") else checkpoint
 
 
 def main(argv):
     del argv
+    from absl import logging
+
     from jaxfuse import training
+
+    logging.set_verbosity(logging.WARNING)  # Orbax logs every restore at INFO
 
     config = FLAGS.config
     checkpoint = Path(FLAGS.checkpoint).absolute()
     workdir = _workdir_of(checkpoint)
     model, params = training.restore_params(checkpoint, config)
     baselines_dir = workdir / "baselines"
+    real = FLAGS.comma2k19 or FLAGS.drive
+    if real:
+        from jaxfuse import io  # the readers, only when a real log is asked for
+
+        ekf_path, agrobot_dir = prepare_baselines(config, baselines_dir)
+        if FLAGS.comma2k19:
+            drive, name = io.read_comma2k19_segment(FLAGS.comma2k19, gnss_rate=5.0).drive, (
+                "comma2k19")
+        else:
+            drive, name = io.read_drive(FLAGS.drive), "drive"
+        evaluate_real_drive(config, model, params, drive, name, Path(FLAGS.out),
+                            Path(FLAGS.ekf_params) if FLAGS.ekf_params else ekf_path,
+                            Path(FLAGS.agrobot) if FLAGS.agrobot else agrobot_dir)
+        return
     evaluate_and_report(
         config, model, params, Path(FLAGS.out), baselines_dir, workdir / "data_cache",
         ekf_params_path=Path(FLAGS.ekf_params) if FLAGS.ekf_params else None,
@@ -269,5 +319,7 @@ if __name__ == "__main__":
     flags.DEFINE_string("out", None, "report folder")
     flags.DEFINE_string("ekf_params", None, "tuned EKF JSON (default: WORKDIR/baselines)")
     flags.DEFINE_string("agrobot", None, "Agrobot folder (default: WORKDIR/baselines)")
+    flags.DEFINE_string("comma2k19", None, "a comma2k19 segment folder to evaluate on")
+    flags.DEFINE_string("drive", None, "a log folder in the open format to evaluate on")
     flags.mark_flags_as_required(["checkpoint", "out"])
     app.run(main)

@@ -19,12 +19,13 @@ from jaxfuse import physics, schema
 
 
 class LossTerms(NamedTuple):
-    """Scalar terms of ``eq:total_loss`` for one segment."""
+    """Scalar terms of ``eq:total_loss`` for one segment, and our gain supervision."""
 
     total: chex.Array
     relative: chex.Array  # sum_k d_k
     validity: chex.Array  # sum_n e_n
     absolute: chex.Array  # sum_n f_n
+    gain: chex.Array  # sum_n of gain_validity_loss (weight 0 in the paper's loss)
 
 
 def _weighted_huber(error: chex.Array, weights: chex.Array, delta: float) -> chex.Array:
@@ -99,6 +100,29 @@ def validity_loss(logits: chex.Array, labels: chex.Array, available: chex.Array)
     return jnp.where(available, ce, 0.0)
 
 
+def gain_validity_loss(gain: chex.Array, labels: chex.Array, available: chex.Array):
+    """Cross entropy of the gain w against the validity of each measured component.
+
+    Not in the paper. On our simulator the end-to-end loss alone drives every gain to
+    one constant near zero early in training (5 s from the truth, dead reckoning beats
+    all but perfect fixes, and one accepted garbage fix costs as much as hundreds of good
+    ones), after which the saturated sigmoid no longer learns. Supervising w towards the
+    paper's own validity labels keeps the gain input-dependent; its weight is
+    ``config.loss.gain_weight`` (0 gives the paper's loss).
+
+    Args:
+      gain: ``[N, 4]`` w = sigmoid(o); labels: ``[N, 3]`` from :func:`validity_labels`
+        (position, speed, heading); available: ``[N]`` bool.
+
+    Returns:
+      ``[N]``, zero on epochs with no message.
+    """
+    target = jnp.stack([labels[:, 0], labels[:, 0], labels[:, 1], labels[:, 2]], axis=-1)
+    w = jnp.clip(gain, 1e-6, 1.0 - 1e-6)
+    ce = -(target * jnp.log(w) + (1.0 - target) * jnp.log1p(-w)).sum(axis=-1)
+    return jnp.where(available, ce, 0.0)
+
+
 def absolute_loss(
     updated: chex.Array, truth: chex.Array, beta: chex.Array, delta: float
 ) -> chex.Array:
@@ -112,6 +136,7 @@ def total_loss(
     validity_logits: chex.Array,
     drive: schema.Drive,
     config: ml_collections.ConfigDict,
+    gain: chex.Array | None = None,
 ) -> LossTerms:
     """``eq:total_loss`` l = sum_k d_k + sum_n e_n + sum_n f_n for one segment.
 
@@ -121,7 +146,8 @@ def total_loss(
       validity_logits: ``[N, 3]`` the classifier's logits.
       drive: the segment (one, unbatched) with its truth.
       config: ``config.loss``: alpha, beta, huber_delta, validity_thresholds and the
-        weights of the three terms (1, 1, 1 in the paper).
+        weights of the three terms (1, 1, 1 in the paper) and of the gain supervision.
+      gain: ``[N, 4]`` the filter's gains, for :func:`gain_validity_loss` (None: 0).
 
     Returns:
       :class:`LossTerms`.
@@ -140,10 +166,13 @@ def total_loss(
     labels = validity_labels(drive.gnss.z, truth_at_epochs, config.validity_thresholds)
     e = validity_loss(validity_logits, labels, drive.gnss.available)
     f = absolute_loss(outputs_updated, truth_at_epochs, config.beta, config.huber_delta)
+    g = jnp.zeros(()) if gain is None else gain_validity_loss(
+        gain, labels, drive.gnss.available).sum()
     relative, validity, absolute = d.sum(), e.sum(), f.sum()
     total = (
         config.relative_weight * relative
         + config.validity_weight * validity
         + config.absolute_weight * absolute
+        + config.gain_weight * g
     )
-    return LossTerms(total, relative, validity, absolute)
+    return LossTerms(total, relative, validity, absolute, g)

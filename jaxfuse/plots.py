@@ -109,13 +109,18 @@ def hard_stretches(results: dict, window_s: float = 30.0) -> list[tuple[str, int
                           centre + window // 2))
     heading = np.unwrap(truth[:, 3])
     turn_window = int(15 / dt)
-    net = np.abs(heading[turn_window:] - heading[:-turn_window])
-    u_turn = int(np.argmin(np.abs(net - np.pi)))
-    stretches.append(("U-turn (sharpest 180 degree turn)", u_turn, u_turn + turn_window))
-    turning = np.convolve(np.abs(np.diff(heading)), np.ones(window), "valid")
-    turning[max(u_turn - window, 0) : u_turn + turn_window] = 0
-    roundabout = int(np.argmax(turning))
-    stretches.append(("roundabout (most turning in 30 s)", roundabout, roundabout + window))
+    if heading.size > 2 * window:
+        net = np.abs(heading[turn_window:] - heading[:-turn_window])
+        u_turn = int(np.argmin(np.abs(net - np.pi)))
+        if net[u_turn] > 2.5:  # only a real reversal of direction is called a U-turn
+            stretches.append(("U-turn", u_turn, u_turn + turn_window))
+        turning = np.convolve(np.abs(np.diff(heading)), np.ones(window), "valid")
+        if stretches and stretches[-1][0] == "U-turn":
+            turning[max(u_turn - window, 0) : u_turn + turn_window] = 0
+        most = int(np.argmax(turning))
+        title = "roundabout (most turning in 30 s)" if turning[most] > 4.0 else (
+            "most turning in 30 s")
+        stretches.append((title, most, most + window))
     return stretches
 
 
@@ -139,11 +144,11 @@ def _plot_paths(ax, results, labels, start=0, stop=None):
     ax.set_ylabel("north (m)")
 
 
-def trip(results: dict, labels: dict[str, str], path: Path):
+def trip(results: dict, labels: dict[str, str], path: Path, title: str = "trip"):
     """The trip's trajectories with zoomed panels on its hardest stretches (Fig. 8)."""
     stretches = hard_stretches(results)
     fig = plt.figure(figsize=(16, 9))
-    grid = fig.add_gridspec(2, 4, height_ratios=(1.6, 1))
+    grid = fig.add_gridspec(2, max(len(stretches), 1), height_ratios=(1.6, 1))
     overview = fig.add_subplot(grid[0, :])
     _plot_paths(overview, results, labels)
     _, drive = results["gnss"]
@@ -162,13 +167,13 @@ def trip(results: dict, labels: dict[str, str], path: Path):
         ax.set_xlim(lo[0] - pad, hi[0] + pad)
         ax.set_ylim(lo[1] - pad, hi[1] + pad)
     overview.legend(loc="best", fontsize=8)
-    overview.set_title("trip: trajectories (numbers mark the zoomed stretches below)")
+    overview.set_title(f"{title}: trajectories (numbers mark the zoomed stretches below)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def error_over_time(results: dict, labels: dict[str, str], path: Path):
+def error_over_time(results: dict, labels: dict[str, str], path: Path, title: str = "trip"):
     """Position error over the trip per method, environments shaded."""
     _, drive = results["gnss"]
     dt = np.asarray(drive.frames.dt[0], np.float64)
@@ -192,7 +197,7 @@ def error_over_time(results: dict, labels: dict[str, str], path: Path):
     ax.set_yscale("log")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("position error (m)")
-    ax.set_title("trip: position error over time (shaded: GNSS environment)")
+    ax.set_title(f"{title}: position error over time (shaded: GNSS environment)")
     ax.legend(fontsize=8, ncol=4, loc="upper right")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

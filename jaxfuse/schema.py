@@ -239,6 +239,36 @@ def state_at_fix(predicted: chex.Array, delay_steps: int) -> chex.Array:
     return predicted[..., r - 1 - delay_steps, :]
 
 
+def split_windows(drive: Drive, num_steps: int) -> Drive:
+    """Cut one drive (no batch axis) into consecutive windows of ``num_steps`` steps, each
+    initialised from the truth one step before it; returns a batch ``[W, ...]`` (the tail
+    shorter than a window is dropped). ``num_steps`` must be a multiple of R."""
+    r = predictions_per_update(drive)
+    if num_steps % r or num_steps <= 0:
+        raise ValueError(f"num_steps: expected a positive multiple of R = {r}, got {num_steps}")
+    count = drive.truth.shape[0] // num_steps
+    if count == 0:
+        raise ValueError(
+            f"num_steps: the drive has {drive.truth.shape[0]} steps, fewer than {num_steps}"
+        )
+    per_epoch = num_steps // r
+
+    def cut(a, per):
+        return np.asarray(a)[: count * per].reshape(count, per, *np.shape(a)[1:])
+
+    starts = np.concatenate(
+        [np.asarray(drive.initial_state)[None],
+         np.asarray(drive.truth)[num_steps - 1 : (count - 1) * num_steps : num_steps]]
+    )
+    return Drive(
+        frames=SensorFrames(*(cut(a, num_steps) for a in drive.frames)),
+        gnss=GnssEpochs(*(cut(a, per_epoch) for a in drive.gnss)),
+        truth=cut(drive.truth, num_steps),
+        initial_state=starts,
+        environment=cut(drive.environment, per_epoch),
+    )
+
+
 def predictions_per_update(drive: Drive) -> int:
     """R = T // N for a drive (static: from shapes)."""
     num_steps = drive.truth.shape[-2]

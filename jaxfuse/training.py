@@ -81,7 +81,9 @@ def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=No
     """:class:`jaxfuse.losses.LossTerms` of the filter on one segment."""
     carry = jf.init_carry(model, drive.initial_state)
     _, out = jf.run(model, params, carry, schema.drive_cycles(drive), dropout_rng)
-    return losses.total_loss(out.predicted, out.updated, out.validity_logits, drive, loss_config)
+    return losses.total_loss(
+        out.predicted, out.updated, out.validity_logits, drive, loss_config, out.gain
+    )
 
 
 def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None):

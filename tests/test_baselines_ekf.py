@@ -172,11 +172,11 @@ def test_gate_rejects_an_outlier_and_keeps_good_components():
         z=z, std=jnp.full(4, 0.5), num_satellites=jnp.array(12.0), dop=jnp.array(1.0),
         solution_type=jnp.array(int(schema.SolutionType.SINGLE)), available=jnp.array(True),
     )
-    x, _, accepted = ekf.update(params, x_pred, cov, gnss)
+    x, _, accepted, _ = ekf.update(params, x_pred, cov, gnss)
     np.testing.assert_array_equal(accepted, [True, False, True, True])
     assert abs(float(x[1]) - 20.0) < 1e-3  # uncorrelated prior: y untouched
     assert 10.0 < float(x[0]) < 10.3
-    x_open, _, accepted_open = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
+    x_open, _, accepted_open, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
     assert accepted_open.all() and float(x_open[1]) > 30.0
 
 
@@ -250,3 +250,23 @@ def test_delayed_fix_innovation_uses_the_prediction_at_the_fix_time():
     np.testing.assert_allclose(out.updated, predicted[-1], atol=1e-4)  # zero innovation
     _, undelayed = ekf.cycle(params, carry, one)
     assert np.abs(np.asarray(undelayed.updated - predicted[-1]))[:2].max() > 1e-3
+
+
+@pytest.mark.parametrize(("dop", "recovers"), [(1.2, True), (99.99, False)])
+def test_gate_timeout_resets_to_plausible_fixes_only(dop, recovers):
+    """A state 60 m off rejects every fix; after the timeout it resets to plausible fixes,
+    but never to fixes flagged as dead-reckoned or stale (DOP 99.99)."""
+    drive = synthetic_drive(40, r=20, seed=3)
+    gnss = drive.gnss._replace(
+        available=np.ones(40, bool),
+        z=np.asarray(schema.epoch_truth(drive)),
+        std=np.full((40, 4), 0.05, np.float32),
+        dop=np.full(40, dop, np.float32),
+    )
+    cycles = _cycles(drive._replace(gnss=gnss))
+    params = ekf.tuned_initial_params()
+    start = jnp.asarray(drive.initial_state).at[0].add(60.0)
+    _, out = ekf.run(params, ekf.init_carry(params, start), cycles)
+    error = np.abs(np.asarray(out.updated[:, 0]) - np.asarray(gnss.z[:, 0]))
+    assert error[10] > 50.0  # gated out at first
+    assert (error[-1] < 0.5) == recovers

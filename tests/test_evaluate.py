@@ -62,3 +62,26 @@ def test_main_job_trains_evaluates_and_writes_the_report(main_job):
     for name in ("error_distribution.png", "trip.png", "trip_error.png"):
         assert (report / name).stat().st_size > 10_000
     assert (report / "table.md").read_text().count("Ours @") >= 3
+
+
+def test_comma2k19_report_from_the_trained_checkpoint(main_job, tmp_path):
+    from jaxfuse.io import comma2k19
+
+    try:
+        segment = comma2k19.default_path()
+    except FileNotFoundError as error:
+        pytest.skip(f"comma2k19 sample not found ({error}); set JAXFUSE_COMMA2K19")
+    workdir, _ = main_job
+    out = tmp_path / "comma"
+    result = subprocess.run(
+        [sys.executable, "-m", "jaxfuse.evaluate", f"--checkpoint={workdir / 'best'}",
+         "--config=configs/tiny.py", f"--comma2k19={segment}", f"--out={out}"],
+        cwd=REPO, capture_output=True, text=True, timeout=900,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    data = json.loads((out / "metrics.json").read_text())
+    assert set(data) == {"comma2k19", "comma2k19_20s"}
+    whole = data["comma2k19"]
+    assert whole["gnss"]["frames"] > 5000
+    assert whole["gnss"]["position_rmse_m"] < 1.0  # latency-compensated u-blox fixes
+    assert (out / "trip.png").stat().st_size > 10_000

@@ -78,3 +78,11 @@ def test_total_loss_is_zero_for_a_perfect_filter_and_sums_terms():
     np.testing.assert_allclose(
         terms.total, terms.relative + terms.validity + terms.absolute, rtol=1e-6
     )
+
+
+def test_gain_validity_loss_hand_computed():
+    gain = jnp.array([[0.9, 0.9, 0.5, 0.2], [0.3, 0.3, 0.3, 0.3]])
+    labels = jnp.array([[1.0, 0.0, 1.0], [0.0, 0.0, 0.0]])  # position ok, speed bad, heading ok
+    loss = losses.gain_validity_loss(gain, labels, jnp.array([True, False]))
+    expected = -(2 * np.log(0.9) + np.log(0.5) + np.log(0.2))
+    np.testing.assert_allclose(loss, [expected, 0.0], rtol=1e-5)

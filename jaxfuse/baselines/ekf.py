@@ -54,6 +54,10 @@ NUM_TYPE_ROWS = schema.NUM_SOLUTION_TYPES + 1  # UNKNOWN gets row 0
 GATE_OPEN = 1e12  # a gate no finite normalised innovation reaches
 CHI2_1DOF_999 = 10.83  # chi-square(1) 99.9 % quantile
 _MIN_GATE_WEIGHT = 1e-6  # soft gate: variance grows at most 1e6-fold
+RESET_AFTER_EPOCHS = 25.0  # 5 s of rejected fixes at 5 Hz before a reset to GNSS
+# A fix counts towards a reset only if its DOP is below this (or unreported): receivers
+# flag the stale and dead-reckoned fixes they emit in tunnels with DOP 99.99.
+RESET_MAX_DOP = 10.0
 
 
 class EkfParams(NamedTuple):
@@ -67,6 +71,10 @@ class EkfParams(NamedTuple):
       log_floor: ``[6, 4]`` log noise floor per solution type row and component.
       log_inflation: ``[6, 4]`` log inflation of the reported std, same layout.
       gate: ``[4]`` threshold on r_i^2 / S_ii per component.
+      gate_timeout: ``[4]`` consecutive gated-out epochs of plausible fixes after which a
+        component is reset to the fix (inf: never). Without it a state that drifted
+        further than its covariance admits (a long tunnel) rejects every later fix and
+        never recovers: PX4's EKF2 resets to GPS after a timeout for the same reason.
     """
 
     log_process_std: chex.Array
@@ -75,13 +83,16 @@ class EkfParams(NamedTuple):
     log_floor: chex.Array
     log_inflation: chex.Array
     gate: chex.Array
+    gate_timeout: chex.Array
 
 
 class EkfCarry(NamedTuple):
-    """Mean ``[4]`` and covariance ``[4, 4]`` after the last update."""
+    """Mean ``[4]``, covariance ``[4, 4]`` after the last update, and per component the
+    number of consecutive epochs whose plausible fix the gate rejected ``[4]``."""
 
     state: chex.Array
     covariance: chex.Array
+    rejected: chex.Array
 
 
 class EkfOutputs(NamedTuple):
@@ -124,6 +135,7 @@ def paper_params() -> EkfParams:
         log_floor=_log_rows(1e-6),
         log_inflation=_log_rows(1.0),
         gate=jnp.full((4,), GATE_OPEN, jnp.float32),
+        gate_timeout=jnp.full((4,), jnp.inf, jnp.float32),
     )
 
 
@@ -135,6 +147,7 @@ def tuned_initial_params() -> EkfParams:
     return paper_params()._replace(
         log_floor=_log_rows([0.3, 0.3, 0.05, 0.01]),
         gate=jnp.full((4,), CHI2_1DOF_999, jnp.float32),
+        gate_timeout=jnp.full((4,), RESET_AFTER_EPOCHS, jnp.float32),
     )
 
 
@@ -201,6 +214,7 @@ def init_carry(params: EkfParams, initial_state: chex.Array) -> EkfCarry:
     return EkfCarry(
         state=jnp.asarray(initial_state, jnp.float32),
         covariance=jnp.diag(jnp.exp(2.0 * params.log_initial_std)),
+        rejected=jnp.zeros(4, jnp.float32),
     )
 
 
@@ -238,7 +252,8 @@ def update(
     gnss: schema.GnssEpochs,
     gate_softness: float | None = None,
     x_measured: chex.Array | None = None,
-) -> tuple[chex.Array, chex.Array, chex.Array]:
+    rejected: chex.Array | None = None,
+) -> tuple[chex.Array, chex.Array, chex.Array, chex.Array]:
     """The gated, masked full-state update with one epoch.
 
     Args:
@@ -249,24 +264,33 @@ def update(
       gate_softness: None for the hard gate; > 0 for the soft gate used while fitting.
       x_measured: the predicted state at the time the fix was measured (a delayed fix),
         whose innovation corrects ``x_pred``; None for ``x_pred`` itself.
+      rejected: ``[4]`` consecutive gated-out plausible fixes so far (None: zeros); at
+        ``params.gate_timeout`` the component is reset to the fix (hard gate only).
 
     Returns:
-      (posterior state ``[4]``, posterior covariance ``[4, 4]``, accepted ``[4]`` bool).
+      (posterior state ``[4]``, posterior covariance ``[4, 4]``, accepted ``[4]`` bool,
+      the updated rejection counts ``[4]``).
     """
     x_measured = x_pred if x_measured is None else x_measured
+    rejected = jnp.zeros(4) if rejected is None else rejected
     observed = gnss.available & jnp.isfinite(gnss.z)
     z = jnp.where(observed, gnss.z, x_measured)  # before any arithmetic: no NaN in gradients
     residual = physics.innovation(z, x_measured)
     variance = measurement_variance(params, gnss)
     nis = residual**2 / (jnp.diagonal(cov) + variance)
+    plausible = observed & ~(gnss.dop >= RESET_MAX_DOP)  # NaN DOP (unreported) counts
     if gate_softness is None:
-        accepted = observed & (nis <= params.gate)
+        reset = plausible & (rejected >= params.gate_timeout)
+        # A reset takes the fix: the prior's variance of that component grows by r^2.
+        cov = cov + jnp.diag(jnp.where(reset, residual**2, 0.0))
+        accepted = observed & ((nis <= params.gate) | reset)
     else:
         weight = jax.nn.sigmoid((params.gate - nis) / gate_softness)
         variance = variance / jnp.maximum(weight, _MIN_GATE_WEIGHT)
         accepted = observed
+    rejected = jnp.where(accepted, 0.0, rejected + plausible)
     x, cov = masked_update(x_pred, cov, residual, variance, accepted.astype(cov.dtype))
-    return _wrap_heading(x), cov, accepted
+    return _wrap_heading(x), cov, accepted, rejected
 
 
 def cycle(
@@ -293,10 +317,10 @@ def cycle(
     """
     predicted, cov = predict(params, carry, inputs.frames)
     x_measured = schema.state_at_fix(predicted, delay_steps)
-    x, cov, accepted = update(
-        params, predicted[-1], cov, inputs.gnss, gate_softness, x_measured
+    x, cov, accepted, rejected = update(
+        params, predicted[-1], cov, inputs.gnss, gate_softness, x_measured, carry.rejected
     )
-    return EkfCarry(x, cov), EkfOutputs(predicted, x, cov, accepted)
+    return EkfCarry(x, cov, rejected), EkfOutputs(predicted, x, cov, accepted)
 
 
 def run(
