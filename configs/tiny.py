@@ -3,9 +3,8 @@
 from configs import default
 
 
-def get_config():
-    config = default.get_config()
-    m = config.model
+def get_model_config():
+    m = default.get_model_config()
     m.motion_hidden = (16, 16, 16, 16, 8, 8, 8)
     m.measurement_hidden = (16, 16, 16, 16)
     m.measurement_lstm = 8
@@ -13,6 +12,13 @@ def get_config():
     m.fusion_encoder = 16
     m.fusion_lstm = 16
     m.fusion_decoder = (16, 8)
+    return m
+
+
+def get_config():
+    config = default.get_config()
+    config.model = get_model_config()
+    config.model.gnss_delay_steps = default.gnss_delay_steps(config.data)
     t = config.train
     t.batch_size = 4
     t.short_epochs = 1

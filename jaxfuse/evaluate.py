@@ -257,6 +257,7 @@ def evaluate_real_drive(config, model, params, drive: schema.Drive, name: str, o
     :func:`evaluate_and_report` under the split names ``name`` and ``name + "_20s"``."""
     start = time.perf_counter()
     model = model.clone(gnss_delay_steps=0)  # the readers already removed the latency
+    drive = schema.trim_epochs(drive, int(np.lcm.reduce(list(RATE_FACTORS.values()))))
     whole = jax.tree.map(lambda a: np.asarray(a)[None], drive)
     dt = float(np.median(drive.frames.dt))
     window = round(WINDOW_S / dt)

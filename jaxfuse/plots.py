@@ -153,14 +153,14 @@ def trip(results: dict, labels: dict[str, str], path: Path, title: str = "trip")
     _plot_paths(overview, results, labels)
     _, drive = results["gnss"]
     truth = np.asarray(drive.truth[0])
-    for i, (title, start, stop) in enumerate(stretches):
+    for i, (name, start, stop) in enumerate(stretches):
         centre = truth[(start + stop) // 2]
         overview.annotate(str(i + 1), centre[:2], fontsize=12, fontweight="bold",
                           color="darkred")
         ax = fig.add_subplot(grid[1, i])
         _plot_paths(ax, results, labels, start, stop)
         t0 = start * float(np.median(drive.frames.dt))
-        ax.set_title(f"{i + 1}: {title}\n(from t = {t0:.0f} s)", fontsize=9)
+        ax.set_title(f"{i + 1}: {name}\n(from t = {t0:.0f} s)", fontsize=9)
         span = truth[start:stop, :2]
         lo, hi = span.min(0), span.max(0)
         pad = max(float((hi - lo).max()) * 0.15, 10.0)

@@ -239,6 +239,25 @@ def state_at_fix(predicted: chex.Array, delay_steps: int) -> chex.Array:
     return predicted[..., r - 1 - delay_steps, :]
 
 
+def trim_epochs(drive: Drive, multiple: int) -> Drive:
+    """Drop trailing cycles so the epoch count is a multiple of ``multiple`` (so that
+    :func:`decimate_gnss` by any divisor of it applies); works with a batch axis too."""
+    r = predictions_per_update(drive)
+    keep = drive.gnss.available.shape[-1] // multiple * multiple
+    if keep == 0:
+        raise ValueError(f"multiple: the drive has fewer than {multiple} epochs")
+    g, f, steps = drive.gnss, drive.frames, keep * r
+    return Drive(
+        frames=SensorFrames(f.imu[..., :steps, :], f.chassis[..., :steps, :], f.dt[..., :steps]),
+        gnss=GnssEpochs(g.z[..., :keep, :], g.std[..., :keep, :],
+                        g.num_satellites[..., :keep], g.dop[..., :keep],
+                        g.solution_type[..., :keep], g.available[..., :keep]),
+        truth=drive.truth[..., :steps, :],
+        initial_state=drive.initial_state,
+        environment=drive.environment[..., :keep],
+    )
+
+
 def split_windows(drive: Drive, num_steps: int) -> Drive:
     """Cut one drive (no batch axis) into consecutive windows of ``num_steps`` steps, each
     initialised from the truth one step before it; returns a batch ``[W, ...]`` (the tail

@@ -205,7 +205,11 @@ def restore_params(checkpoint_dir: str | Path, config) -> tuple[nets.FusionModel
     """The model and parameters of the latest checkpoint in ``checkpoint_dir`` (a
     ``WORKDIR/best`` or ``WORKDIR/checkpoints`` folder), for evaluation or streaming."""
     model = nets.make_model(config.model)
-    abstract = jax.eval_shape(lambda: jf.init_params(model, jax.random.key(0)))
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    abstract = jax.tree.map(
+        lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
+        jax.eval_shape(lambda: jf.init_params(model, jax.random.key(0))),
+    )
     with ocp.CheckpointManager(Path(checkpoint_dir).absolute()) as manager:
         step = manager.latest_step()
         if step is None:
@@ -214,7 +218,9 @@ def restore_params(checkpoint_dir: str | Path, config) -> tuple[nets.FusionModel
             step,
             args=ocp.args.Composite(
                 state=ocp.args.PyTreeRestore(
-                    item={"params": abstract}, partial_restore=True
+                    item={"params": abstract},
+                    restore_args=ocp.checkpoint_utils.construct_restore_args({"params": abstract}),
+                    partial_restore=True,
                 )
             ),
         )
@@ -312,7 +318,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
             writer.write(done, scalars)
             bar.set_postfix(stage=STAGES[plan.stage][0], loss=f"{scalars['loss']:.4g}",
                             rel=f"{scalars['relative']:.3g}", val=f"{scalars['validity']:.3g}",
-                            abs=f"{scalars['absolute']:.3g}")
+                            abs=f"{scalars['absolute']:.3g}", gain=f"{scalars['gain']:.3g}")
         if done % tc.checkpoint_every == 0 or done == total_steps:
             meta = {"step": done, "stage": plan.stage, "epoch": plan.epoch}
             _save(latest, done, state, meta)

@@ -15,21 +15,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import default
+from configs import tiny
 from jaxfuse import filter as jf
 from jaxfuse import nets, schema
 
 
 def tiny_model_config():
-    m = default.get_model_config()
-    m.motion_hidden = (16, 16, 16, 16, 8, 8, 8)
-    m.measurement_hidden = (16, 16, 16, 16)
-    m.measurement_lstm = 8
-    m.classifier_hidden = 8
-    m.fusion_encoder = 16
-    m.fusion_lstm = 16
-    m.fusion_decoder = (16, 8)
-    return m
+    return tiny.get_model_config()
 
 
 def synthetic_drive(num_cycles: int, r: int = 20, seed: int = 0, batch: int | None = None):

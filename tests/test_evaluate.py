@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from jaxfuse import evaluate, metrics
@@ -83,5 +84,8 @@ def test_comma2k19_report_from_the_trained_checkpoint(main_job, tmp_path):
     assert set(data) == {"comma2k19", "comma2k19_20s"}
     whole = data["comma2k19"]
     assert whole["gnss"]["frames"] > 5000
-    assert whole["gnss"]["position_rmse_m"] < 1.0  # latency-compensated u-blox fixes
+    # Held between 5 Hz epochs at highway speed, the fixes are metres off at most frames;
+    # the filters, predicting between epochs, are not.
+    assert whole["ekf_tuned"]["position_rmse_m"] < whole["gnss"]["position_rmse_m"] < 5.0
+    assert all(np.isfinite(row["position_rmse_m"]) for row in whole.values())
     assert (out / "trip.png").stat().st_size > 10_000
