@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from jaxfuse import schema
-from jaxfuse.io.logformat import read_drive, write_drive
+from jaxfuse.io.logformat import GNSS_COLUMNS, read_drive, write_drive
 
 NUM_EPOCHS, R = 6, 10
 
@@ -89,20 +89,7 @@ def _asynchronous_log(folder: Path) -> None:
     # 5 Hz fixes with one missing (t = 1.4) and 2 ms of jitter.
     t_fix = np.array([0.2, 0.4, 0.6, 0.8, 1.0, 1.2, 1.6, 1.8, 2.0, 2.2, 2.4, 2.6, 2.8])
     t_fix = t_fix + np.resize([0.002, -0.002], t_fix.size)
-    gnss_columns = (
-        "t",
-        "x",
-        "y",
-        "v",
-        "psi",
-        "std_x",
-        "std_y",
-        "std_v",
-        "std_psi",
-        "num_satellites",
-        "dop",
-        "solution_type",
-    )
+    gnss_columns = GNSS_COLUMNS
     nan = np.full_like(t_fix, np.nan)
     _write_csv(
         folder / "gnss.csv",
