@@ -2,13 +2,15 @@
 
     python benchmarks/latency.py [--config configs/paper.py] [--json PATH] [--quick]
 
-* streaming: one jitted ``step`` call per cycle from the host, each result ready
-  (``block_until_ready``) before the next call; batch 1.
+* streaming: one jitted call per cycle (a run over one cycle) from the host, each result
+  ready (``block_until_ready``) before the next call; batch 1.
 * scan: one jitted ``run`` over many cycles, time per cycle; batch 1.
 * batched: cycles per second for 1, 64 and 1024 vehicles at once (``vmap`` of the scan).
 
 Compile time is reported apart from the timed calls; figures are medians and 90th
 percentiles over repetitions. Model widths default to the paper's (``configs/paper.py``).
+Methods: the learned filter, both EKFs and Agrobot, each behind the baselines' ``Method``
+interface (untrained weights: the timing does not depend on them).
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from jaxfuse import evaluate, nets, schema
 from jaxfuse import filter as jf
-from jaxfuse import nets, schema
+from jaxfuse.baselines import agrobot, ekf
 
 
 def load_config(path: str):
@@ -80,47 +83,58 @@ def _row(method, mode, r, batch, per_cycle_s, compile_s):
     }
 
 
-def bench_learned(model, params, r: int, num_cycles: int, repeats: int, batches):
+def bench_method(name: str, method, r: int, num_cycles: int, repeats: int, batches):
+    """Streaming (one jitted single-cycle call per cycle, each result ready before the
+    next), scan (one call over ``num_cycles``) and batched (vmap) rows of one method."""
     rows = []
-    cycles = synthetic_cycles(num_cycles, r)
-    carry = jf.init_carry(model, jnp.zeros(4))
+    cycles = jax.tree.map(jnp.asarray, synthetic_cycles(num_cycles, r))
+    carry = method.init_carry(method.params, jnp.zeros(4))
+    run = jax.jit(lambda c, x: method.run(method.params, c, x))
 
-    step = jf.make_step(model)
-    one = jax.tree.map(lambda a: jnp.asarray(a[0]), jf.CycleInputs(cycles.frames, cycles.gnss))
+    one = jax.tree.map(lambda a: a[:1], cycles)
     start = time.perf_counter()
-    jax.block_until_ready(step(params, carry, one))
+    jax.block_until_ready(run(carry, one))
     compile_s = time.perf_counter() - start
 
     def streaming():
         c = carry
         for _ in range(num_cycles):
-            c, out = step(params, c, one)
+            c, out = run(c, one)
             out.updated.block_until_ready()
         return c
 
     per_cycle = _timed(streaming, repeats) / num_cycles
-    rows.append(_row("ours", "streaming", r, 1, per_cycle, compile_s))
+    rows.append(_row(name, "streaming", r, 1, per_cycle, compile_s))
 
-    run = jf.make_run(model)
-    cycles_j = jax.tree.map(jnp.asarray, cycles)
     start = time.perf_counter()
-    jax.block_until_ready(run(params, carry, cycles_j))
+    jax.block_until_ready(run(carry, cycles))
     compile_s = time.perf_counter() - start
-    per_cycle = _timed(lambda: run(params, carry, cycles_j), repeats) / num_cycles
-    rows.append(_row("ours", "scan", r, 1, per_cycle, compile_s))
+    per_cycle = _timed(lambda: run(carry, cycles), repeats) / num_cycles
+    rows.append(_row(name, "scan", r, 1, per_cycle, compile_s))
 
     for batch in batches:
         batched = jax.tree.map(jnp.asarray, synthetic_cycles(num_cycles, r, batch))
-        carries = jf.init_carry(model, jnp.zeros((batch, 4)))
-        vrun = jax.jit(jax.vmap(lambda c, x: jf.run(model, params, c, x)))
+        carries = jax.vmap(lambda s: method.init_carry(method.params, s))(jnp.zeros((batch, 4)))
+        vrun = jax.jit(jax.vmap(lambda c, x: method.run(method.params, c, x)))
         start = time.perf_counter()
         jax.block_until_ready(vrun(carries, batched))
         compile_s = time.perf_counter() - start
         per_call = _timed(lambda vrun=vrun, c=carries, b=batched: vrun(c, b), max(repeats // 4, 3))
-        row = _row("ours", "batched", r, batch, per_call / num_cycles, compile_s)
+        row = _row(name, "batched", r, batch, per_call / num_cycles, compile_s)
         row["vehicle_cycles_per_s"] = float(batch * num_cycles / np.median(per_call))
         rows.append(row)
     return rows
+
+
+def methods(model_config) -> dict:
+    """Every method behind the baselines' interface; untrained weights (same timing)."""
+    model = nets.make_model(model_config)
+    return {
+        "ours": evaluate.learned_method(model, jf.init_params(model, jax.random.key(0))),
+        "ekf_paper": ekf.paper_method(),
+        "ekf_tuned": ekf.tuned_method(ekf.tuned_initial_params(), model.gnss_delay_steps),
+        "agrobot": agrobot.method(agrobot.init_params(jax.random.key(0))),
+    }
 
 
 def environment() -> dict:
@@ -141,14 +155,16 @@ def main():
     parser.add_argument("--quick", action="store_true", help="fewer repetitions and rates")
     args = parser.parse_args()
 
-    model = nets.make_model(load_config(args.config))
-    params = jf.init_params(model, jax.random.key(0))
     rates = (20,) if args.quick else (20, 40, 100)
     repeats = 5 if args.quick else 20
     rows = []
-    for r in rates:
-        batches = (1, 64) if args.quick else ((1, 64, 1024) if r == 20 else ())
-        rows += bench_learned(model, params, r, num_cycles=100, repeats=repeats, batches=batches)
+    for name, method in methods(load_config(args.config)).items():
+        # Agrobot updates once per 20-frame window by design: R = 20 only.
+        for r in rates if name != "agrobot" else (20,):
+            full = (1, 64) if name == "agrobot" else (1, 64, 1024)  # its TCN: ~5 s a call
+            batches = (1, 64) if args.quick else (full if r == 20 else ())
+            rows += bench_method(name, method, r, num_cycles=100, repeats=repeats,
+                                 batches=batches)
 
     env = environment()
     print(json.dumps(env))
