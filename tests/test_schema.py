@@ -1,0 +1,47 @@
+"""Schema helpers: cutting drives into cycles and windows, decimation, trimming."""
+
+import numpy as np
+import pytest
+
+from conftest import synthetic_drive
+from jaxfuse import schema
+
+
+@pytest.fixture(scope="module")
+def drive():
+    return synthetic_drive(num_cycles=30, seed=9)
+
+
+def test_to_cycles_reshapes_and_refuses_a_ragged_drive(drive):
+    cycles = schema.drive_cycles(drive)
+    assert cycles.frames.imu.shape == (30, 20, 6)
+    np.testing.assert_array_equal(cycles.frames.dt[3], drive.frames.dt[60:80])
+    with pytest.raises(ValueError, match="multiple"):
+        schema.to_cycles(drive.frames._replace(dt=drive.frames.dt[:-1]), drive.gnss)
+
+
+def test_decimation_keeps_the_epochs_that_end_the_longer_cycles(drive):
+    slow = schema.decimate_gnss(drive, 5)
+    assert schema.predictions_per_update(slow) == 100
+    np.testing.assert_array_equal(slow.gnss.available, drive.gnss.available[4::5])
+    np.testing.assert_array_equal(schema.epoch_truth(slow), drive.truth[99::100])
+    with pytest.raises(ValueError, match="factor"):
+        schema.decimate_gnss(drive, 7)
+
+
+def test_trim_epochs_drops_whole_trailing_cycles(drive):
+    trimmed = schema.trim_epochs(drive, 8)
+    assert trimmed.gnss.z.shape == (24, 4) and trimmed.truth.shape == (480, 4)
+    assert trimmed.frames.dt.shape == (480,) and trimmed.frames.imu.shape == (480, 6)
+    np.testing.assert_array_equal(trimmed.truth, drive.truth[:480])
+
+
+def test_split_windows_start_each_window_from_the_truth_before_it(drive):
+    windows = schema.split_windows(drive, 200)
+    assert windows.truth.shape == (3, 200, 4) and windows.gnss.z.shape == (3, 10, 4)
+    np.testing.assert_array_equal(windows.initial_state[0], drive.initial_state)
+    np.testing.assert_array_equal(windows.initial_state[1], drive.truth[199])
+    np.testing.assert_array_equal(windows.initial_state[2], drive.truth[399])
+    np.testing.assert_array_equal(windows.frames.imu[2], drive.frames.imu[400:600])
+    with pytest.raises(ValueError, match="multiple of R"):
+        schema.split_windows(drive, 210)
