@@ -119,19 +119,18 @@ def baseline_methods(ekf_params_path: Path, agrobot_dir: Path, delay_steps: int)
 
 
 def run_all(methods: dict[str, Method], learned: Method, drive: schema.Drive):
-    """Estimates of every method on ``drive``: ``{key: (Estimates, drive it ran on)}``."""
-    results = {key: (run_method(m, drive), drive) for key, m in methods.items()}
+    """Every method on ``drive``: ``{key: (Estimates, the drive it ran on, method)}``."""
+    results = {key: (run_method(m, drive), drive, m) for key, m in methods.items()}
     for key, factor in RATE_FACTORS.items():
         decimated = schema.decimate_gnss(drive, factor)
-        results[key] = (run_method(learned, decimated), decimated)
+        results[key] = (run_method(learned, decimated), decimated, learned)
     return results
 
 
-def metrics_of(results, methods: dict[str, Method]) -> dict[str, metrics.Metrics]:
+def metrics_of(results) -> dict[str, metrics.Metrics]:
     return {
-        key: metrics.compute_metrics(est, drive, methods[key].has_heading if key in methods
-                                     else True)
-        for key, (est, drive) in results.items()
+        key: metrics.compute_metrics(est, drive, method.has_heading)
+        for key, (est, drive, method) in results.items()
     }
 
 
@@ -201,7 +200,7 @@ def evaluate(model, params, ekf_params_path: Path, agrobot_dir: Path,
     for name, drive in datasets_.items():
         results = run_all(methods, learned, drive)
         all_results[name] = results
-        all_metrics[name] = metrics_of(results, methods)
+        all_metrics[name] = metrics_of(results)
     return all_metrics, all_results
 
 
@@ -215,10 +214,15 @@ def write_report(all_metrics, all_results, out_dir: Path, trip_name: str | None 
     as_json = {s: {k: metrics_dict(m) for k, m in ms.items()} for s, ms in all_metrics.items()}
     (out_dir / "metrics.json").write_text(json.dumps(as_json, indent=1))
     first = next(iter(all_results))
-    plots.error_distribution(all_results[first], METHOD_LABELS,
-                             out_dir / "error_distribution.png")
+    first_results = all_results[first]
+    plots.error_distribution(
+        {k: r[:2] for k, r in first_results.items()}, METHOD_LABELS,
+        out_dir / "error_distribution.png",
+        no_heading=tuple(k for k, (_, _, method) in first_results.items()
+                         if not method.has_heading),
+    )
     if trip_name in all_results:
-        results = {k: all_results[trip_name][k] for k in TRIP_METHODS}
+        results = {k: all_results[trip_name][k][:2] for k in TRIP_METHODS}
         plots.trip(results, METHOD_LABELS, out_dir / "trip.png", title=trip_name)
         plots.error_over_time(results, METHOD_LABELS, out_dir / "trip_error.png",
                               title=trip_name)

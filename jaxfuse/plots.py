@@ -45,8 +45,9 @@ def _bin_labels(bins, unit: str) -> list[str]:
 
 
 def error_distribution(results: dict, labels: dict[str, str], path: Path,
-                       no_heading: tuple[str, ...] = ("agrobot",)):
-    """Stacked columns: the share of frames per error bin, per method (Fig. 6)."""
+                       no_heading: tuple[str, ...] = ()):
+    """Stacked columns: the share of frames per error bin, per method (Fig. 6); the
+    methods in ``no_heading`` estimate no heading and get no heading column."""
     fig, axes = plt.subplots(1, 2, figsize=(13, 4.8))
     for ax, field, bins, unit in ((axes[0], "position", POSITION_BINS_M, "m"),
                                   (axes[1], "heading", HEADING_BINS_RAD, "rad")):
