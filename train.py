@@ -12,6 +12,7 @@ from pathlib import Path
 from absl import app, flags, logging
 from ml_collections import config_flags
 
+from configs import default
 from jaxfuse import training
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -24,6 +25,7 @@ _EVALUATE = flags.DEFINE_bool("evaluate", True, "Evaluate against the baselines 
 def main(argv):
     del argv
     logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO
+    training.check_config(_CONFIG.value, default.get_config())
     if _EVALUATE.value:
         training.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     else:

@@ -282,11 +282,13 @@ def main(argv):
     del argv
     from absl import logging
 
+    from configs import default
     from jaxfuse import training
 
     logging.set_verbosity(logging.WARNING)  # Orbax logs every restore at INFO
 
     config = FLAGS.config
+    training.check_config(config, default.get_config())
     checkpoint = Path(FLAGS.checkpoint).absolute()
     workdir = _workdir_of(checkpoint)
     model, params = training.restore_params(checkpoint, config)

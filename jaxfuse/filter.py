@@ -228,12 +228,33 @@ def run(
     return jax.lax.scan(body, carry, (CycleInputs(cycles.frames, cycles.gnss), keys))
 
 
-def make_step(model: FusionModel):
+def make_step(model: FusionModel, validate: bool = True):
     """A jitted ``step(params, carry, cycle_inputs) -> (carry, outputs)`` for online use:
-    one call per cycle as the data arrives (batch 1, evaluation mode)."""
-    return jax.jit(lambda params, carry, inputs: cycle(model, params, carry, inputs))
+    one call per cycle as the data arrives (batch 1, evaluation mode).
+
+    With ``validate``, each call first checks its inputs on the host
+    (:func:`jaxfuse.schema.validate_inputs`: a clear error for bad frames, a warning and a
+    missing epoch for a fix without a position); ``validate=False`` skips that for a
+    caller that validated its stream already and wants the lowest latency.
+    """
+    step = jax.jit(lambda params, carry, inputs: cycle(model, params, carry, inputs))
+    if not validate:
+        return step
+
+    def checked_step(params, carry, inputs: CycleInputs):
+        return step(params, carry, CycleInputs(*schema.validate_inputs(*inputs)))
+
+    return checked_step
 
 
-def make_run(model: FusionModel):
-    """A jitted ``run(params, carry, cycles) -> (carry, outputs)`` (evaluation mode)."""
-    return jax.jit(lambda params, carry, cycles: run(model, params, carry, cycles))
+def make_run(model: FusionModel, validate: bool = True):
+    """A jitted ``run(params, carry, cycles) -> (carry, outputs)`` (evaluation mode); with
+    ``validate``, cycles are checked on the host first (see :func:`make_step`)."""
+    run_jitted = jax.jit(lambda params, carry, cycles: run(model, params, carry, cycles))
+    if not validate:
+        return run_jitted
+
+    def checked_run(params, carry, cycles: schema.Cycles):
+        return run_jitted(params, carry, schema.validate_cycles(cycles))
+
+    return checked_run

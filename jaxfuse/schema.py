@@ -11,14 +11,6 @@ Frames
 
 Timing
 ------
-Absent data
------------
-A quality field the receiver does not report (DOP on a u-blox fix, say) is NaN, and an
-unreported solution type is ``SolutionType.UNKNOWN`` (-1). A component of ``z`` that is not
-measured (no dual-antenna heading) is NaN: every filter treats that component as
-unobserved on that epoch (no correction of it), and the networks see a presence flag
-beside a zeroed value instead of the NaN.
-
 A drive is a sequence of ``T`` prediction steps (100 Hz nominal, but the per-step ``dt`` is
 data: the filter never assumes 10 ms) and ``N`` GNSS epochs. Epochs are aligned to the
 prediction grid: epoch ``n`` belongs to step ``(n + 1) * R - 1`` where ``R = T // N`` is the
@@ -31,6 +23,26 @@ latency). Filters take that delay in prediction steps as a static setting and co
 fix with their prediction at that earlier step (:func:`state_at_fix`); a reader that
 already moved fixes to their measurement times (comma2k19) gives a delay of 0.
 
+Absent data
+-----------
+A quality field the receiver does not report (DOP on a u-blox fix, say) is NaN, and an
+unreported solution type is ``SolutionType.UNKNOWN`` (-1). A component of ``z`` that is not
+measured (no dual-antenna heading) is NaN: every filter treats that component as
+unobserved on that epoch (no correction of it), and the networks see a presence flag
+beside a zeroed value instead of the NaN.
+
+Validation
+----------
+Inside ``jit`` nothing can be raised on values, so the filters are written to stay
+finite on anything a receiver sends (garbage fixes, NaN or inf fields, negative std).
+Before that, :func:`validate_inputs` checks concrete inputs on the host at the public
+entry points (``filter.make_run`` / ``make_step``, evaluation, training): non-finite or
+out-of-range frames and unit errors raise a ValueError naming the field, the index, the
+expected range and the value; an available epoch whose position is NaN is usable as a
+missing epoch, and is turned into one with an :class:`InputWarning`. Readers repair what
+can be repaired (NaN IMU or chassis samples are interpolated, counted and warned about,
+see :mod:`jaxfuse.io.resample`) before they build a drive.
+
 The control vector
 ------------------
 u = [v, a, omega] is read from the frames in exactly one place, :func:`control_from_frames`:
@@ -41,6 +53,7 @@ yaw rate gz.
 from __future__ import annotations
 
 import enum
+import warnings
 from typing import NamedTuple
 
 import chex
@@ -78,6 +91,16 @@ CHASSIS_STATIONARY = CHASSIS_CHANNELS.index("stationary")
 CHASSIS_ACCEL_FORWARD = CHASSIS_CHANNELS.index("accel_forward")
 CHASSIS_ACCEL_LATERAL = CHASSIS_CHANNELS.index("accel_lateral")
 CHASSIS_YAW_RATE = CHASSIS_CHANNELS.index("yaw_rate")
+
+# Physical limits on |value|: beyond them a value is a unit error (km/h, degrees, deg/s,
+# mm/s^2), not a measurement. Readers and :func:`validate_inputs` refuse it.
+MAX_SPEED = 100.0  # m/s
+MAX_ANGLE = 2.0 * np.pi  # rad
+MAX_STEERING = 4.0 * np.pi  # rad; two turns of the wheel either way
+MAX_RATE = 10.0  # rad/s
+MAX_ACCEL = 100.0  # m/s^2
+STATIONARY_SPEED = 0.1  # m/s, below which a car with no stationary flag counts as standing
+MAX_DT = 1.0  # s between prediction steps; a longer gap is a break in the log
 
 
 class SolutionType(enum.IntEnum):
@@ -374,3 +397,98 @@ def control_from_frames(frames: SensorFrames) -> chex.Array:
 def stack_drives(drives: list[Drive]) -> Drive:
     """Stack same-shaped drives into one batched drive (numpy, leading axis)."""
     return jax.tree.map(lambda *xs: np.stack(xs), *drives)
+
+
+class InputWarning(UserWarning):
+    """Input data that was usable after a documented repair (see "Validation")."""
+
+
+# (field, channel slice or index, limit on |value|, unit, what exceeding it suggests)
+_FRAME_LIMITS = (
+    ("frames.imu", slice(0, 3), MAX_ACCEL, "m/s^2", "not m/s^2"),
+    ("frames.imu", slice(3, 6), MAX_RATE, "rad/s", "deg/s"),
+    ("frames.chassis", slice(0, 5), MAX_SPEED, "m/s", "km/h"),
+    ("frames.chassis", CHASSIS_STEERING, MAX_STEERING, "rad", "degrees"),
+    ("frames.chassis", slice(CHASSIS_ACCEL_FORWARD, CHASSIS_ACCEL_LATERAL + 1), MAX_ACCEL,
+     "m/s^2", "not m/s^2"),
+    ("frames.chassis", CHASSIS_YAW_RATE, MAX_RATE, "rad/s", "deg/s"),
+)
+
+
+def _is_traced(tree) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
+
+
+def _refuse(field: str, mask: np.ndarray, values: np.ndarray, expected: str) -> None:
+    """Raise naming the first element of ``values`` where ``mask`` holds."""
+    if np.any(mask):
+        index = tuple(int(i) for i in np.argwhere(mask)[0])
+        value = values[index].item()
+        shown = f"{value:.6g}" if isinstance(value, float) else value
+        raise ValueError(f"{field}: expected {expected}, got {shown} at index {list(index)}")
+
+
+def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrames, GnssEpochs]:
+    """Check concrete filter inputs on the host; returns them, repaired where documented.
+
+    Works on any leading shape (frames ``[..., T, C]`` or ``[..., N, R, C]``). Traced
+    values (inside a caller's ``jit``) are returned unchecked: shapes are checked at trace
+    time by :func:`check_cycles`, and the filters stay finite on any GNSS values.
+
+    Raises:
+      ValueError: naming the field, the index, what was expected and the value: non-finite
+        frames, dt outside (0, MAX_DT], values beyond the physical limits (unit errors),
+        infinite GNSS values, negative std, satellite counts or DOP, solution types outside
+        :class:`SolutionType`, |v| or |psi| of z beyond MAX_SPEED or MAX_ANGLE.
+
+    Warns:
+      InputWarning: available epochs whose x or y is NaN; they become missing epochs.
+    """
+    if _is_traced((frames, gnss)):
+        return frames, gnss
+    imu, chassis, dt = (np.asarray(a) for a in frames)
+    _refuse("frames.dt", ~(np.isfinite(dt) & (dt > 0) & (dt <= MAX_DT)), dt,
+            f"finite step lengths in (0, {MAX_DT}] s")
+    for field, values in (("frames.imu", imu), ("frames.chassis", chassis)):
+        _refuse(field, ~np.isfinite(values), values,
+                "finite values (readers interpolate missing samples; see jaxfuse.io)")
+    for field, channels, limit, unit, hint in _FRAME_LIMITS:
+        values = (imu if field == "frames.imu" else chassis)[..., channels]
+        _refuse(f"{field}[..., {channels}]", np.abs(values) > limit, values,
+                f"|value| <= {limit:.4g} {unit} (are the units {hint}?)")
+
+    z, std, sats, dop = (np.asarray(a) for a in gnss[:4])
+    solution_type, available = np.asarray(gnss.solution_type), np.asarray(gnss.available)
+    for field, values in (("gnss.z", z), ("gnss.std", std), ("gnss.num_satellites", sats),
+                          ("gnss.dop", dop)):
+        _refuse(field, np.isinf(values), values, "finite values or NaN (missing)")
+    for field, values in (("gnss.std", std), ("gnss.num_satellites", sats), ("gnss.dop", dop)):
+        _refuse(field, values < 0, values, ">= 0 or NaN (not reported)")
+    _refuse("gnss.z[..., 2]", np.abs(z[..., 2]) > MAX_SPEED, z[..., 2],
+            f"|v| <= {MAX_SPEED:.4g} m/s (are the units km/h?)")
+    _refuse("gnss.z[..., 3]", np.abs(z[..., 3]) > MAX_ANGLE, z[..., 3],
+            f"|psi| <= {MAX_ANGLE:.4g} rad (are the units degrees?)")
+    _refuse("gnss.solution_type", ~np.isin(solution_type, [int(s) for s in SolutionType]),
+            solution_type, f"one of {[int(s) for s in SolutionType]}")
+
+    lost = available & ~np.isfinite(z[..., :2]).all(-1)
+    if np.any(lost):
+        warnings.warn(
+            f"gnss.z: {int(lost.sum())} available epoch(s) have no finite position; they "
+            f"are treated as missing epochs (first at index {np.argwhere(lost)[0].tolist()})",
+            InputWarning, stacklevel=2,
+        )
+        gnss = gnss._replace(available=available & ~lost)
+    return frames, gnss
+
+
+def validate_drive(drive: Drive) -> Drive:
+    """:func:`validate_inputs` on a drive's frames and epochs; returns the drive, repaired."""
+    frames, gnss = validate_inputs(drive.frames, drive.gnss)
+    return drive._replace(frames=frames, gnss=gnss)
+
+
+def validate_cycles(cycles: Cycles) -> Cycles:
+    """:func:`check_cycles`, then :func:`validate_inputs`; returns the cycles, repaired."""
+    check_cycles(cycles)
+    return Cycles(*validate_inputs(cycles.frames, cycles.gnss))

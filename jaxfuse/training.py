@@ -26,6 +26,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -41,7 +42,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
 from jaxfuse import filter as jf
-from jaxfuse import losses, nets, schema
+from jaxfuse import integrity, losses, nets, schema
 
 STAGES = (("short", "train_short", "short_epochs"), ("long", "train_long", "long_epochs"))
 
@@ -179,6 +180,66 @@ def load_training_data(config: ml_collections.ConfigDict) -> TrainingData:
     return TrainingData((short, train_long), validation)
 
 
+def check_config(config: ml_collections.ConfigDict, reference: ml_collections.ConfigDict,
+                 where: str = "config") -> None:
+    """Refuse a config whose keys or value types differ from ``reference`` (the default
+    config: every key jaxfuse reads, with its type), naming the key.
+
+    An int is accepted where a float is due; a sequence where a sequence is due (its
+    length may differ: layer widths), with numbers where numbers are due.
+
+    Raises:
+      ValueError: an unknown key (a typo creates one silently in a config file), a
+        missing key or a value of the wrong type.
+    """
+    unknown = sorted(set(config.keys()) - set(reference.keys()))
+    if unknown:
+        raise ValueError(f"{where}.{unknown[0]}: unknown key; expected one of "
+                         f"{sorted(reference.keys())}")
+    missing = sorted(set(reference.keys()) - set(config.keys()))
+    if missing:
+        raise ValueError(f"{where}.{missing[0]}: missing")
+    for key, expected in reference.items():
+        value, name = config[key], f"{where}.{key}"
+        if isinstance(expected, ml_collections.ConfigDict):
+            if not isinstance(value, ml_collections.ConfigDict):
+                raise ValueError(f"{name}: expected a ConfigDict, got {type(value).__name__}")
+            check_config(value, expected, name)
+        elif not _same_kind(value, expected):
+            raise ValueError(f"{name}: expected a {type(expected).__name__} like "
+                             f"{expected!r}, got {type(value).__name__} {value!r}")
+
+
+def _same_kind(value, expected) -> bool:
+    if expected is None:
+        return True
+    if isinstance(expected, bool) or isinstance(value, bool):
+        return isinstance(value, bool) and isinstance(expected, bool)
+    if isinstance(expected, float):
+        return isinstance(value, int | float)
+    if isinstance(expected, tuple | list):
+        if not isinstance(value, tuple | list):
+            return False
+        return not expected or all(_same_kind(v, expected[0]) for v in value)
+    return isinstance(value, type(expected))
+
+
+def validate_training_data(data: TrainingData) -> TrainingData:
+    """Each split through :func:`jaxfuse.schema.validate_drive`, and finite truth (the
+    losses compare with it everywhere)."""
+    named = [(f"data.stages[{i}]", d) for i, d in enumerate(data.stages)]
+    checked = []
+    for name, drive in [*named, ("data.validation", data.validation)]:
+        for field, values in (("truth", drive.truth), ("initial_state", drive.initial_state)):
+            values = np.asarray(values)
+            if not np.isfinite(values).all():
+                index = np.argwhere(~np.isfinite(values))[0].tolist()
+                raise ValueError(f"{name}.{field}: expected finite values, got "
+                                 f"{values[tuple(index)]} at index {index}")
+        checked.append(schema.validate_drive(drive))
+    return TrainingData(tuple(checked[:2]), checked[2])
+
+
 def _checkpoint_managers(workdir: Path, config):
     options = ocp.CheckpointManagerOptions(max_to_keep=config.train.keep_checkpoints, create=True)
     best_options = ocp.CheckpointManagerOptions(
@@ -194,6 +255,9 @@ def _checkpoint_managers(workdir: Path, config):
 
 
 def _save(manager, step: int, state: TrainState, meta: dict, metrics=None):
+    # Digests of what was saved: a checkpoint damaged on disk later is detected on restore.
+    meta = {**meta, "state_sha256": integrity.tree_digest(state),
+            "params_sha256": integrity.tree_digest(state.params)}
     manager.save(
         step,
         args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
@@ -201,30 +265,64 @@ def _save(manager, step: int, state: TrainState, meta: dict, metrics=None):
     )
 
 
+def _restore_verified(manager, item_args, digest_key: str, extract):
+    """The newest checkpoint of ``manager`` that restores and whose digest matches.
+
+    A damaged one (unreadable, or its contents differ from the digest saved with it) is
+    moved out of the way into ``<dir>-damaged/`` with a message, and the previous one is
+    tried, so training resumes from the last good state and can save that step again.
+
+    Args:
+      manager: an Orbax CheckpointManager.
+      item_args: the ``state`` restore args.
+      digest_key: which digest of the meta to check (``state_sha256``, ``params_sha256``).
+      extract: restored state -> the tree the digest covers.
+
+    Returns:
+      (step, restored state), or None if no checkpoint is good.
+    """
+    directory = Path(manager.directory)
+    for step in sorted(manager.all_steps(), reverse=True):
+        try:
+            restored = manager.restore(
+                step, args=ocp.args.Composite(state=item_args, meta=ocp.args.JsonRestore())
+            )
+            saved = restored.meta.get(digest_key)
+            if saved is not None and integrity.tree_digest(extract(restored.state)) != saved:
+                raise ValueError("its contents differ from the digest saved with it")
+            return step, restored.state
+        except Exception as error:  # any failure to read means the same: unusable
+            aside = directory.with_name(directory.name + "-damaged") / str(step)
+            aside.parent.mkdir(exist_ok=True)
+            shutil.rmtree(aside, ignore_errors=True)
+            shutil.move(directory / str(step), aside)
+            manager.reload()
+            print(f"{directory / str(step)}: damaged checkpoint ({type(error).__name__}: "
+                  f"{str(error).splitlines()[0][:200]}); moved to {aside}, trying the previous "
+                  f"one")
+    return None
+
+
 def restore_params(checkpoint_dir: str | Path, config) -> tuple[nets.FusionModel, chex.ArrayTree]:
-    """The model and parameters of the latest checkpoint in ``checkpoint_dir`` (a
-    ``WORKDIR/best`` or ``WORKDIR/checkpoints`` folder), for evaluation or streaming."""
+    """The model and parameters of the latest good checkpoint in ``checkpoint_dir`` (a
+    ``WORKDIR/best`` or ``WORKDIR/checkpoints`` folder), for evaluation or streaming; a
+    damaged checkpoint is set aside and the previous one used (see :func:`train`)."""
     model = nets.make_model(config.model)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     abstract = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
         jax.eval_shape(lambda: jf.init_params(model, jax.random.key(0))),
     )
+    item = ocp.args.PyTreeRestore(
+        item={"params": abstract},
+        restore_args=ocp.checkpoint_utils.construct_restore_args({"params": abstract}),
+        partial_restore=True,
+    )
     with ocp.CheckpointManager(Path(checkpoint_dir).absolute()) as manager:
-        step = manager.latest_step()
-        if step is None:
-            raise FileNotFoundError(f"checkpoint_dir: no checkpoint in {checkpoint_dir}")
-        restored = manager.restore(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.PyTreeRestore(
-                    item={"params": abstract},
-                    restore_args=ocp.checkpoint_utils.construct_restore_args({"params": abstract}),
-                    partial_restore=True,
-                )
-            ),
-        )
-    return model, restored.state["params"]
+        found = _restore_verified(manager, item, "params_sha256", lambda s: s["params"])
+    if found is None:
+        raise FileNotFoundError(f"checkpoint_dir: no usable checkpoint in {checkpoint_dir}")
+    return model, found[1]["params"]
 
 
 class MetricsWriter:
@@ -260,7 +358,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     """
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
-    data = data or load_training_data(config)
+    data = validate_training_data(data or load_training_data(config))
     tc = config.train
     mesh = data_mesh()
     if tc.batch_size % mesh.size:
@@ -282,12 +380,15 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     params = jf.init_params(model, jax.random.key(config.seed))
     state = TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params))
     latest, best = _checkpoint_managers(workdir, config)
-    if latest.latest_step() is not None:
-        state = latest.restore(
-            latest.latest_step(),
-            args=ocp.args.Composite(state=ocp.args.StandardRestore(state)),
-        ).state
+    found = _restore_verified(latest, ocp.args.StandardRestore(state), "state_sha256",
+                              lambda s: s)
+    if found is not None:
+        state = found[1]
         print(f"Resumed from {workdir / 'checkpoints'} at step {int(state.step)}.")
+    # Steps past the resumed one (after a damaged checkpoint) are trained again, identically.
+    for step in best.all_steps():
+        if step > int(state.step):
+            best.delete(step)
     state = replicate(state, mesh)
 
     train_step = make_train_step(model, optimizer, config.loss, config.seed)

@@ -22,7 +22,7 @@ def _drive(seed: int = 0) -> schema.Drive:
     chassis = rng.uniform(0.0, 20.0, (t, 10)).astype(f32)
     chassis[:, schema.CHASSIS_STEERING] = rng.uniform(-0.5, 0.5, t)
     chassis[:, schema.CHASSIS_STATIONARY] = 0.0
-    chassis[:, schema.CHASSIS_YAW_RATE] = np.nan  # a channel the car lacks
+    chassis[:, schema.CHASSIS_YAW_RATE] = imu[:, schema.IMU_GZ]
     z = np.column_stack(
         [rng.normal(0, 50, (n, 2)), rng.uniform(0, 20, n), rng.uniform(-3, 3, n)]
     ).astype(f32)
@@ -121,7 +121,8 @@ def _asynchronous_log(folder: Path) -> None:
 
 def test_asynchronous_log_is_resampled_onto_the_grid(tmp_path):
     _asynchronous_log(tmp_path)
-    drive = read_drive(tmp_path)
+    with pytest.warns(schema.InputWarning, match="yaw_rate absent; derived"):
+        drive = read_drive(tmp_path)  # the log has no yaw_rate channel
     assert schema.predictions_per_update(drive) == 20  # 5 Hz GNSS on a 100 Hz grid
     g = drive.gnss
     np.testing.assert_array_equal(g.available, np.arange(g.available.size) != 6)
@@ -134,7 +135,8 @@ def test_asynchronous_log_is_resampled_onto_the_grid(tmp_path):
     np.testing.assert_allclose(g.z[ok, 0], 2 * epoch_t[ok], atol=1e-5)
     np.testing.assert_allclose(drive.frames.imu[:, 0], 0.1 * times, atol=1e-5)
     np.testing.assert_allclose(drive.frames.chassis[:, 0], 5 + times, atol=1e-5)
-    assert np.all(np.isnan(drive.frames.chassis[:, schema.CHASSIS_YAW_RATE]))
+    np.testing.assert_array_equal(drive.frames.chassis[:, schema.CHASSIS_YAW_RATE],
+                                  drive.frames.imu[:, schema.IMU_GZ])
     np.testing.assert_allclose(drive.truth[:, 3], 0.1 * times, atol=1e-5)
     np.testing.assert_allclose(
         drive.initial_state[0], 2 * (times[0] - drive.frames.dt[0]), atol=1e-5
@@ -175,10 +177,6 @@ def _drop_column(folder: Path, name: str, column: str) -> None:
             lambda f: _edit(f, "gnss.csv", "t", 3, _cell(f, "gnss.csv", "t", 2)),
             r"gnss.csv: column t: expected strictly increasing.*row 3",
         ),
-        (
-            lambda f: _edit(f, "imu.csv", "gz", 4, "nan"),
-            r"imu.csv: column gz: expected finite values, got nan at data row 4",
-        ),
         (lambda f: _edit(f, "truth.csv", "x", 2, "inf"), r"truth.csv: column x: expected finite"),
         (
             lambda f: _edit(f, "chassis.csv", "speed", 7, "120"),
@@ -197,10 +195,6 @@ def _drop_column(folder: Path, name: str, column: str) -> None:
             r"imu.csv: column az: expected \|value\| <= 100 m/s\^2",
         ),
         (
-            lambda f: _edit(f, "gnss.csv", "x", 1, "nan"),
-            r"gnss.csv: column x: expected a finite position",
-        ),
-        (
             lambda f: _edit(f, "gnss.csv", "solution_type", 1, "7"),
             r"gnss.csv: column solution_type: expected one of",
         ),
@@ -215,13 +209,11 @@ def _drop_column(folder: Path, name: str, column: str) -> None:
         "missing-column",
         "non-monotonic",
         "duplicate-time",
-        "nan",
         "inf",
         "speed-kmh",
         "psi-degrees",
         "gyro-degs",
         "accel",
-        "gnss-position",
         "solution-type",
         "negative-dop",
         "not-numbers",
@@ -232,6 +224,47 @@ def test_validation_errors_name_file_column_and_row(tmp_path, corrupt, message):
     write_drive(_drive(), tmp_path)
     corrupt(tmp_path)
     with pytest.raises(ValueError, match=message):
+        read_drive(tmp_path)
+
+
+def test_nan_imu_samples_are_interpolated_and_counted(tmp_path):
+    drive = _drive()
+    write_drive(drive, tmp_path)
+    for row in (4, 5):
+        _edit(tmp_path, "imu.csv", "gz", row, "nan")
+    with pytest.warns(schema.InputWarning, match=r"imu.csv: NaN samples interpolated .* gz \(2\)"):
+        back = read_drive(tmp_path)
+    gz = back.frames.imu[:, schema.IMU_GZ]
+    t = np.cumsum(drive.frames.dt.astype(np.float64))
+    expected = np.interp(t[3:5], t[[2, 5]], drive.frames.imu[[2, 5], schema.IMU_GZ])
+    np.testing.assert_allclose(gz[3:5], expected, rtol=1e-5)
+    np.testing.assert_array_equal(np.delete(gz, [3, 4]), np.delete(drive.frames.imu[:, 5], [3, 4]))
+
+
+def test_an_available_fix_without_position_becomes_a_missing_epoch(tmp_path):
+    write_drive(_drive(), tmp_path)
+    _edit(tmp_path, "gnss.csv", "x", 1, "nan")
+    with pytest.warns(schema.InputWarning, match="treated as missing epochs"):
+        back = read_drive(tmp_path)
+    assert not back.gnss.available[0] and back.gnss.available[1]
+
+
+def test_absent_chassis_channels_are_derived_and_a_missing_speed_refused(tmp_path):
+    write_drive(_drive(), tmp_path)
+    rows = len((tmp_path / "chassis.csv").read_text().splitlines())
+    for row in range(1, rows):
+        for column in ("yaw_rate", "stationary"):
+            _edit(tmp_path, "chassis.csv", column, row, "nan")
+    with pytest.warns(schema.InputWarning, match="stationary, yaw_rate absent; derived"):
+        back = read_drive(tmp_path)
+    chassis = back.frames.chassis
+    np.testing.assert_array_equal(chassis[:, schema.CHASSIS_YAW_RATE], back.frames.imu[:, 5])
+    np.testing.assert_array_equal(chassis[:, schema.CHASSIS_STATIONARY],
+                                  np.abs(chassis[:, 0]) < 0.1)
+    for row in range(1, rows):
+        for column in ("speed", "wheel_fl"):
+            _edit(tmp_path, "chassis.csv", column, row, "nan")
+    with pytest.raises(ValueError, match="column speed: expected the speed or all four wheel"):
         read_drive(tmp_path)
 
 

@@ -122,6 +122,14 @@ def test_cache_round_trip_and_invalidation(cfg, tmp_path):
     assert not _equal(first, regenerated)
     (tmp_path / "test.npz").write_bytes(b"half-written")  # a torn file is never read
     assert _equal(regenerated, datasets.load_or_generate(changed, "test", str(tmp_path)))
+    whole = (tmp_path / "test.npz").read_bytes()
+    (tmp_path / "test.npz").write_bytes(whole[: len(whole) // 2])  # truncated on disk
+    assert _equal(regenerated, datasets.load_or_generate(changed, "test", str(tmp_path)))
+    damaged = bytearray(whole)
+    damaged[len(whole) // 2] ^= 0xFF  # one flipped byte inside an (uncompressed) array
+    (tmp_path / "test.npz").write_bytes(bytes(damaged))
+    assert _equal(regenerated, datasets.load_or_generate(changed, "test", str(tmp_path)))
+    assert (tmp_path / "test.npz").read_bytes() == whole  # regenerated, bit for bit
     assert not [p for p in os.listdir(tmp_path) if p.startswith(".tmp-")]
 
 

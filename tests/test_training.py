@@ -1,5 +1,6 @@
 """Training: it learns, resumes exactly (also after kill -9), and shards over devices."""
 
+import json
 import os
 import signal
 import subprocess
@@ -124,22 +125,35 @@ def test_data_parallel_loss_equals_single_device():
     assert one[-1] < one[0]
 
 
-def test_kill_minus_nine_then_resume_matches_uninterrupted(tmp_path):
-    """train.py killed with SIGKILL after its first checkpoint resumes to the same final
-    parameters as a run that was never interrupted."""
-    command = [sys.executable, "train.py", "--config", "configs/tiny.py", "--noevaluate"]
+def _checkpoint_steps(workdir: Path) -> set[int]:
+    return {int(p.name) for p in (workdir / "checkpoints").glob("[0-9]*") if p.name.isdigit()}
+
+
+def test_killed_three_times_then_resumed_matches_uninterrupted(tmp_path):
+    """train.py killed with SIGKILL at three moments (after a checkpoint appears, plus a
+    random delay that lands in compiling, training or saving) resumes each time and ends
+    with the same parameters as a run that was never interrupted."""
+    command = [sys.executable, "train.py", "--config", "configs/tiny.py", "--noevaluate",
+               "--config.train.checkpoint_every=1"]
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     killed = tmp_path / "killed"
-    proc = subprocess.Popen([*command, f"--workdir={killed}"], cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 300
-    while not list((killed / "checkpoints").glob("[0-9]*")) and time.time() < deadline:
-        if proc.poll() is not None:
-            break
-        time.sleep(0.05)
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    rng = np.random.default_rng(0)
+    kills = 0
+    for _ in range(3):
+        before = _checkpoint_steps(killed) if killed.exists() else set()
+        proc = subprocess.Popen([*command, f"--workdir={killed}"], cwd=REPO, env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.time() + 300
+        while proc.poll() is None and time.time() < deadline:
+            if (killed / "checkpoints").exists() and _checkpoint_steps(killed) - before:
+                break
+            time.sleep(0.02)
+        time.sleep(rng.uniform(0.0, 0.5))
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            kills += 1
+        proc.wait()
+    assert kills >= 2, "the runs finished before they could be killed"
     subprocess.run([*command, f"--workdir={killed}"], cwd=REPO, env=env, check=True,
                    capture_output=True, timeout=600)
     clean = tmp_path / "clean"
@@ -149,3 +163,53 @@ def test_kill_minus_nine_then_resume_matches_uninterrupted(tmp_path):
     _, resumed = training.restore_params(killed / "checkpoints", config)
     _, reference = training.restore_params(clean / "checkpoints", config)
     assert _params_equal(resumed, reference)
+
+
+def _damage(step_dir: Path, how: str):
+    for file in (step_dir / "state").rglob("d/*"):
+        data = bytearray(file.read_bytes())
+        if how == "truncate":
+            file.write_bytes(bytes(data[: len(data) // 2]))
+        else:
+            data[len(data) // 2] ^= 0xFF
+            file.write_bytes(bytes(data))
+
+
+@pytest.mark.parametrize("how", ["truncate", "flip"])
+def test_damaged_checkpoint_is_detected_and_the_previous_one_used(
+    data, uninterrupted, tmp_path, capsys, how
+):
+    config = tiny.get_config()
+    training.train(config, tmp_path, data=data, stop_after=5)  # checkpoints at 2 and 4
+    _damage(tmp_path / "checkpoints" / "4", how)
+    capsys.readouterr()
+    _, resumed = training.train(config, tmp_path, data=data)
+    out = capsys.readouterr().out
+    assert "checkpoints/4: damaged checkpoint" in out and "at step 2" in out
+    assert (tmp_path / "checkpoints-damaged" / "4").is_dir()
+    assert _params_equal(resumed.params, uninterrupted[1].params)
+    # Evaluation's restore does the same on its own folder.
+    _damage(tmp_path / "checkpoints" / "6", how)
+    _, params = training.restore_params(tmp_path / "checkpoints", config)
+    assert "checkpoints/6: damaged checkpoint" in capsys.readouterr().out
+    assert _params_equal(params, training.restore_params(tmp_path / "checkpoints", config)[1])
+
+
+def test_same_seed_gives_bit_identical_loss_curves_and_outputs(data, uninterrupted, tmp_path):
+    def curve(workdir):
+        rows = [json.loads(line) for line in (workdir / "metrics.jsonl").open()]
+        return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in rows]
+
+    model, again = training.train(tiny.get_config(), tmp_path, data=data)
+    assert curve(tmp_path) == curve(uninterrupted[0])  # floats compared exactly
+    assert _params_equal(again.params, uninterrupted[1].params)
+    from jaxfuse import filter as jf
+    from jaxfuse import schema
+
+    drive = jax.tree.map(lambda a: a[0], data.validation)
+    run = jf.make_run(model)
+    outputs = [
+        run(state.params, jf.init_carry(model, drive.initial_state), schema.drive_cycles(drive))
+        for state in (again, uninterrupted[1])
+    ]
+    assert _params_equal(*outputs)

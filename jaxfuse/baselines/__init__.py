@@ -56,6 +56,7 @@ def run_method(method: Method, drive: schema.Drive) -> schema.Estimates:
         _, outputs = method.run(params, method.init_carry(params, initial_state), cycles)
         return schema.Estimates(outputs.predicted, outputs.updated)
 
+    drive = schema.validate_drive(drive)
     batched = jax.jit(jax.vmap(one, in_axes=(None, 0, 0)))
     cycles = jax.tree.map(jnp.asarray, schema.drive_cycles(drive))
     return batched(method.params, jnp.asarray(drive.initial_state), cycles)

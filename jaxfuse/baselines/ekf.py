@@ -58,6 +58,9 @@ RESET_AFTER_EPOCHS = 25.0  # 5 s of rejected fixes at 5 Hz before a reset to GNS
 # A fix counts towards a reset only if its DOP is below this (or unreported): receivers
 # flag the stale and dead-reckoned fixes they emit in tunnels with DOP 99.99.
 RESET_MAX_DOP = 10.0
+# Reported std is trusted within these bounds (m, m/s or rad): beyond them a receiver's
+# figure is garbage, and an infinite or zero variance would break the Cholesky solve.
+STD_RANGE = (1e-3, 1e4)
 
 
 class EkfParams(NamedTuple):
@@ -203,6 +206,7 @@ def measurement_variance(params: EkfParams, gnss: schema.GnssEpochs) -> chex.Arr
     """sigma^2 of each component of one epoch, ``[4]``: fallback, inflation, floor."""
     reported_ok = jnp.isfinite(gnss.std) & (gnss.std > 0)
     std = jnp.where(reported_ok, gnss.std, jnp.exp(params.log_fallback_std))
+    std = jnp.clip(std, *STD_RANGE)
     row = jnp.clip(gnss.solution_type + 1, 0, NUM_TYPE_ROWS - 1)
     inflation = jnp.exp(params.log_inflation[row])
     floor = jnp.exp(params.log_floor[row])

@@ -80,9 +80,11 @@ from jaxfuse.schema import (
     CHASSIS_WHEELS,
     CHASSIS_YAW_RATE,
     IMU_GZ,
+    STATIONARY_SPEED,
     Drive,
     Environment,
     SolutionType,
+    validate_drive,
 )
 
 ENV_VAR = "JAXFUSE_COMMA2K19"
@@ -90,7 +92,6 @@ NATIVE_GNSS_RATE_HZ = 10.0
 GPS_UTC_LEAP_SECONDS = 18.0  # GPS - UTC from 2017-01-01 on; comma2k19 was recorded in 2018
 _GPS_EPOCH_UNIX_S = 315964800.0  # 1980-01-06 in Unix seconds
 _SECONDS_PER_WEEK = 604800.0
-STATIONARY_SPEED = 0.1  # m/s, below which the car counts as standing
 MIN_COG_SPEED = 0.5  # m/s, below which course over ground is meaningless
 _MOUNT_MIN_SPEED = 3.0  # m/s, travel direction used for the mount calibration
 DERIVED_CHASSIS = ("stationary", "accel_forward", "accel_lateral", "yaw_rate")
@@ -393,7 +394,9 @@ def _to_drive(
         environment=np.full(m, Environment.UNKNOWN),
         available=np.ones(m, bool),
     )
-    drive = assemble_drive(grid, imu, chassis, table, resample_truth(grid, pose_t, truth_state))
+    drive = validate_drive(
+        assemble_drive(grid, imu, chassis, table, resample_truth(grid, pose_t, truth_state))
+    )
     present = grid.fix_index >= 0
     pr_std_epochs = np.where(present, pr_std[np.maximum(grid.fix_index, 0)], np.nan)
     g = drive.gnss

@@ -60,6 +60,7 @@ from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import NamedTuple
 
@@ -70,20 +71,36 @@ from jaxfuse.io.resample import (
     GnssTable,
     Grid,
     assemble_drive,
+    fill_missing,
     make_grid,
     resample,
     resample_truth,
 )
 from jaxfuse.schema import (
+    CHASSIS_ACCEL_FORWARD,
+    CHASSIS_ACCEL_LATERAL,
     CHASSIS_CHANNELS,
+    CHASSIS_SPEED,
+    CHASSIS_STATIONARY,
+    CHASSIS_STEERING,
+    CHASSIS_WHEELS,
+    CHASSIS_YAW_RATE,
     IMU_CHANNELS,
+    MAX_ACCEL,
+    MAX_ANGLE,
+    MAX_RATE,
+    MAX_SPEED,
+    MAX_STEERING,
     STATE_NAMES,
+    STATIONARY_SPEED,
     Drive,
     Environment,
     GnssEpochs,
+    InputWarning,
     SensorFrames,
     SolutionType,
     predictions_per_update,
+    validate_drive,
 )
 
 FORMAT_NAME = "jaxfuse-log"
@@ -111,29 +128,23 @@ _TIME_FORMAT = "%.17g"  # float64 times, exact
 _VALUE_FORMAT = "%.9g"  # float32 values, exact
 _INT_FORMAT = "%d"
 
-_MAX_SPEED = 100.0  # m/s
-_MAX_ANGLE = 2.0 * np.pi  # rad
-_MAX_STEERING = 4.0 * np.pi  # rad; two turns of the wheel either way
-_MAX_RATE = 10.0  # rad/s
-_MAX_ACCEL = 100.0  # m/s^2
-
 # (file, column) -> (limit on |value|, unit, what exceeding it suggests)
 _RANGES = {
-    **{("imu.csv", c): (_MAX_ACCEL, "m/s^2", "not m/s^2") for c in ("ax", "ay", "az")},
-    **{("imu.csv", c): (_MAX_RATE, "rad/s", "deg/s") for c in ("gx", "gy", "gz")},
+    **{("imu.csv", c): (MAX_ACCEL, "m/s^2", "not m/s^2") for c in ("ax", "ay", "az")},
+    **{("imu.csv", c): (MAX_RATE, "rad/s", "deg/s") for c in ("gx", "gy", "gz")},
     **{
-        ("chassis.csv", c): (_MAX_SPEED, "m/s", "km/h")
+        ("chassis.csv", c): (MAX_SPEED, "m/s", "km/h")
         for c in ("speed", "wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
     },
-    ("chassis.csv", "steering_wheel_angle"): (_MAX_STEERING, "rad", "degrees"),
-    ("chassis.csv", "accel_forward"): (_MAX_ACCEL, "m/s^2", "not m/s^2"),
-    ("chassis.csv", "accel_lateral"): (_MAX_ACCEL, "m/s^2", "not m/s^2"),
-    ("chassis.csv", "yaw_rate"): (_MAX_RATE, "rad/s", "deg/s"),
-    ("gnss.csv", "v"): (_MAX_SPEED, "m/s", "km/h"),
-    ("gnss.csv", "psi"): (_MAX_ANGLE, "rad", "degrees"),
-    ("gnss.csv", "std_psi"): (_MAX_ANGLE, "rad", "degrees"),
-    ("truth.csv", "v"): (_MAX_SPEED, "m/s", "km/h"),
-    ("truth.csv", "psi"): (_MAX_ANGLE, "rad", "degrees"),
+    ("chassis.csv", "steering_wheel_angle"): (MAX_STEERING, "rad", "degrees"),
+    ("chassis.csv", "accel_forward"): (MAX_ACCEL, "m/s^2", "not m/s^2"),
+    ("chassis.csv", "accel_lateral"): (MAX_ACCEL, "m/s^2", "not m/s^2"),
+    ("chassis.csv", "yaw_rate"): (MAX_RATE, "rad/s", "deg/s"),
+    ("gnss.csv", "v"): (MAX_SPEED, "m/s", "km/h"),
+    ("gnss.csv", "psi"): (MAX_ANGLE, "rad", "degrees"),
+    ("gnss.csv", "std_psi"): (MAX_ANGLE, "rad", "degrees"),
+    ("truth.csv", "v"): (MAX_SPEED, "m/s", "km/h"),
+    ("truth.csv", "psi"): (MAX_ANGLE, "rad", "degrees"),
 }
 
 
@@ -323,14 +334,6 @@ def _check_gnss(file: Path, table: dict[str, np.ndarray]) -> np.ndarray:
             f"{file}: column available: expected 0 or 1, got {available[row]} at data row {row + 1}"
         )
     available = available.astype(bool)
-    for column in ("x", "y"):
-        bad = available & ~np.isfinite(table[column])
-        if np.any(bad):
-            row = int(np.argmax(bad))
-            raise ValueError(
-                f"{file}: column {column}: expected a finite position on available rows, got "
-                f"{table[column][row]} at data row {row + 1}"
-            )
     checks = (
         ("solution_type", [int(s) for s in SolutionType]),
         ("environment", [int(e) for e in Environment]),
@@ -391,7 +394,7 @@ def read_drive(path: str | os.PathLike) -> Drive:
     """
     folder = Path(path)
     meta = read_meta(folder)
-    imu = _read_table(folder, "imu.csv", IMU_COLUMNS, IMU_COLUMNS)
+    imu = _read_table(folder, "imu.csv", IMU_COLUMNS, ("t",))
     chassis = _read_table(folder, "chassis.csv", CHASSIS_COLUMNS, ("t",))
     gnss = _read_table(
         folder, "gnss.csv", GNSS_COLUMNS, ("t", "solution_type"), GNSS_OPTIONAL_COLUMNS
@@ -408,9 +411,21 @@ def read_drive(path: str | os.PathLike) -> Drive:
         grid = make_grid(gnss["t"], t_lo, t_hi, rate_hz=meta.rate_hz)
 
     steps = grid.step_times
-    imu_values = resample(steps, imu["t"], np.column_stack([imu[c] for c in IMU_CHANNELS]))
-    chassis_values = resample(
-        steps, chassis["t"], np.column_stack([chassis[c] for c in CHASSIS_CHANNELS])
+    imu_samples = fill_missing(
+        imu["t"], np.column_stack([imu[c] for c in IMU_CHANNELS]), IMU_CHANNELS,
+        str(folder / "imu.csv"),
+    )
+    empty = ~np.isfinite(imu_samples).any(axis=0)
+    if empty.any():
+        raise ValueError(f"{folder / 'imu.csv'}: column {IMU_CHANNELS[int(np.argmax(empty))]}: "
+                         f"expected at least one finite sample, got none")
+    chassis_samples = fill_missing(
+        chassis["t"], np.column_stack([chassis[c] for c in CHASSIS_CHANNELS]), CHASSIS_CHANNELS,
+        str(folder / "chassis.csv"),
+    )
+    imu_values = resample(steps, imu["t"], imu_samples)
+    chassis_values = derive_missing_chassis(
+        imu_values, resample(steps, chassis["t"], chassis_samples), str(folder / "chassis.csv")
     )
     if truth is not None:
         truth_state = np.column_stack([truth[c] for c in STATE_NAMES])
@@ -428,4 +443,48 @@ def read_drive(path: str | os.PathLike) -> Drive:
         environment=gnss.get("environment", np.full(m, Environment.UNKNOWN)).astype(np.int64),
         available=available,
     )
-    return assemble_drive(grid, imu_values, chassis_values, table, truth_values)
+    return validate_drive(assemble_drive(grid, imu_values, chassis_values, table, truth_values))
+
+
+def derive_missing_chassis(imu: np.ndarray, chassis: np.ndarray, source: str) -> np.ndarray:
+    """Fill the chassis channels a car lacks (all-NaN columns) from the others, with an
+    :class:`~jaxfuse.schema.InputWarning` listing them.
+
+    Accelerations and yaw rate come from the IMU (ax, ay, gz), missing wheel speeds from
+    |speed| and a missing speed from the mean wheel speed (unsigned), the stationary flag
+    from |speed| < ``STATIONARY_SPEED``, and a missing steering angle is zero.
+
+    Args:
+      imu: ``[T, 6]`` IMU on the steps.
+      chassis: ``[T, 10]`` chassis on the steps, NaN columns for absent channels.
+      source: the file, for messages.
+
+    Raises:
+      ValueError: neither the speed nor all four wheel speeds are present (the control
+        needs a speed).
+    """
+    chassis = np.array(chassis, np.float64)
+    missing = ~np.isfinite(chassis).all(axis=0)
+    wheels = chassis[:, CHASSIS_WHEELS]
+    if missing[CHASSIS_SPEED]:
+        if missing[CHASSIS_WHEELS].any():
+            raise ValueError(f"{source}: column speed: expected the speed or all four wheel "
+                             f"speeds, got neither")
+        chassis[:, CHASSIS_SPEED] = wheels.mean(axis=1)
+    speed = chassis[:, CHASSIS_SPEED]
+    sources = {
+        CHASSIS_ACCEL_FORWARD: imu[:, 0],
+        CHASSIS_ACCEL_LATERAL: imu[:, 1],
+        CHASSIS_YAW_RATE: imu[:, 5],
+        CHASSIS_STATIONARY: (np.abs(speed) < STATIONARY_SPEED).astype(np.float64),
+        CHASSIS_STEERING: np.zeros_like(speed),
+        **{i: np.abs(speed) for i in range(CHASSIS_WHEELS.start, CHASSIS_WHEELS.stop)},
+    }
+    for channel, values in sources.items():
+        if missing[channel]:
+            chassis[:, channel] = values
+    if missing.any():
+        names = [CHASSIS_CHANNELS[i] for i in np.flatnonzero(missing)]
+        warnings.warn(f"{source}: channel(s) {', '.join(names)} absent; derived (see "
+                      f"derive_missing_chassis)", InputWarning, stacklevel=2)
+    return chassis

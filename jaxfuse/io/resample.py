@@ -18,6 +18,7 @@ first); the grid is trimmed to the window where every stream exists.
 
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import numpy as np
@@ -29,6 +30,7 @@ from jaxfuse.schema import (
     Drive,
     Environment,
     GnssEpochs,
+    InputWarning,
     SensorFrames,
     SolutionType,
 )
@@ -204,6 +206,40 @@ def resample_truth(grid: Grid, t, state) -> np.ndarray:
         [resample(times, t, state[:, :3]), resample_angle(times, t, state[:, 3])[:, None]],
         axis=-1,
     )
+
+
+def fill_missing(times, values, names, source: str) -> np.ndarray:
+    """NaN samples of each column, linearly interpolated in time from the nearest finite
+    samples (held at the ends); each repaired column is counted in an
+    :class:`~jaxfuse.schema.InputWarning`. A column with no finite sample stays NaN.
+
+    Args:
+      times: ``[K]`` sample times, s.
+      values: ``[K, C]`` samples.
+      names: the C column names, for the warning.
+      source: the file or stream, for the warning.
+
+    Returns:
+      ``[K, C]`` float64 samples.
+    """
+    values = np.array(values, np.float64)
+    repaired = []
+    for column, name in enumerate(names):
+        finite = np.isfinite(values[:, column])
+        if finite.all() or not finite.any():
+            continue
+        values[~finite, column] = np.interp(
+            times[~finite], times[finite], values[finite, column]
+        )
+        repaired.append(f"{name} ({int((~finite).sum())})")
+    if repaired:
+        warnings.warn(
+            f"{source}: NaN samples interpolated from their neighbours in column(s) "
+            f"{', '.join(repaired)}",
+            InputWarning,
+            stacklevel=2,
+        )
+    return values
 
 
 def assemble_drive(grid: Grid, imu, chassis, gnss: GnssTable, truth_with_initial) -> Drive:

@@ -19,8 +19,10 @@ Cache format (:func:`load_or_generate`): ``<cache_dir>/<split>.npz`` holding one
 :class:`jaxfuse.schema.Drive` leaf named by its path (``frames.imu``, ``gnss.z``, ...,
 ``truth``, ``initial_state``, ``environment``) plus ``config_hash``; and
 ``<cache_dir>/<split>.json``, the manifest ``{"format", "split", "config_hash",
-"segments", "steps", "epochs"}``. Both are written to a temporary file and moved into place
-with ``os.replace`` (npz first), and a cache is used only if both hashes match the config's.
+"segments", "steps", "epochs", "arrays_sha256"}``. Both are written atomically
+(:func:`jaxfuse.integrity.atomic_write`, npz first), and a cache is used only if both
+config hashes match the config's and the arrays' digest matches the manifest's; a
+truncated, damaged or stale cache is generated again.
 """
 
 from __future__ import annotations
@@ -28,14 +30,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
+import zipfile
 from collections.abc import Iterator, Sequence
 from typing import NamedTuple
 
 import ml_collections
 import numpy as np
 
-from jaxfuse import schema
+from jaxfuse import integrity, schema
 from jaxfuse.schema import Environment, SolutionType
 from jaxfuse.sim import gnss, processes, scenarios, sensors, vehicle
 from jaxfuse.sim.config import SPLITS
@@ -320,18 +322,6 @@ def _from_leaves(arrays) -> schema.Drive:
     )
 
 
-def _atomic_write(path: str, write) -> None:
-    folder = os.path.dirname(path) or "."
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-
-
 def load_or_generate(cfg: ml_collections.ConfigDict, split: str, cache_dir: str) -> schema.Drive:
     """A whole split from the disk cache, generating (and caching) it when stale or absent.
 
@@ -347,13 +337,16 @@ def load_or_generate(cfg: ml_collections.ConfigDict, split: str, cache_dir: str)
             manifest = json.load(f)
         if manifest.get("config_hash") == digest:
             with np.load(npz_path) as data:
-                if str(data["config_hash"]) == digest:
-                    return _from_leaves({k: data[k] for k in data.files})
-    except (OSError, ValueError, KeyError):
-        pass
+                leaves = {k: data[k] for k in data.files if k != "config_hash"}
+                if (str(data["config_hash"]) == digest
+                        and integrity.tree_digest(leaves) == manifest.get("arrays_sha256")):
+                    return _from_leaves(leaves)
+            print(f"{npz_path}: damaged or stale cache; generating it again")
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        print(f"{npz_path}: unreadable cache; generating it again")
     drive = generate_split(cfg, split)
     arrays = _leaves(drive)
-    _atomic_write(npz_path, lambda f: np.savez(f, config_hash=np.array(digest), **arrays))
+    integrity.atomic_write(npz_path, lambda f: np.savez(f, config_hash=np.array(digest), **arrays))
     manifest = {
         "format": CACHE_FORMAT,
         "split": split,
@@ -361,6 +354,8 @@ def load_or_generate(cfg: ml_collections.ConfigDict, split: str, cache_dir: str)
         "segments": int(drive.truth.shape[0]),
         "steps": int(drive.truth.shape[1]),
         "epochs": int(drive.environment.shape[1]),
+        "arrays_sha256": integrity.tree_digest(arrays),
     }
-    _atomic_write(manifest_path, lambda f: f.write(json.dumps(manifest, indent=1).encode()))
+    text = json.dumps(manifest, indent=1).encode()
+    integrity.atomic_write(manifest_path, lambda f: f.write(text))
     return drive
