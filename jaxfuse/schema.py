@@ -403,29 +403,60 @@ class InputWarning(UserWarning):
     """Input data that was usable after a documented repair (see "Validation")."""
 
 
-# (field, channel slice or index, limit on |value|, unit, what exceeding it suggests)
-_FRAME_LIMITS = (
-    ("frames.imu", slice(0, 3), MAX_ACCEL, "m/s^2", "not m/s^2"),
-    ("frames.imu", slice(3, 6), MAX_RATE, "rad/s", "deg/s"),
-    ("frames.chassis", slice(0, 5), MAX_SPEED, "m/s", "km/h"),
-    ("frames.chassis", CHASSIS_STEERING, MAX_STEERING, "rad", "degrees"),
-    ("frames.chassis", slice(CHASSIS_ACCEL_FORWARD, CHASSIS_ACCEL_LATERAL + 1), MAX_ACCEL,
-     "m/s^2", "not m/s^2"),
-    ("frames.chassis", CHASSIS_YAW_RATE, MAX_RATE, "rad/s", "deg/s"),
+# Per channel: (limit on |value|, unit, what exceeding it suggests); None: no limit.
+_ACCEL_LIMIT = (MAX_ACCEL, "m/s^2", "not m/s^2")
+_RATE_LIMIT = (MAX_RATE, "rad/s", "deg/s")
+_SPEED_LIMIT = (MAX_SPEED, "m/s", "km/h")
+_IMU_LIMITS = (_ACCEL_LIMIT,) * 3 + (_RATE_LIMIT,) * 3
+_CHASSIS_LIMITS = (_SPEED_LIMIT,) * 5 + (
+    (MAX_STEERING, "rad", "degrees"), None, _ACCEL_LIMIT, _ACCEL_LIMIT, _RATE_LIMIT
 )
+# z: x and y have no physical limit (a garbage fix is a measurement), only finiteness.
+_Z_LIMITS = (None, None, (MAX_SPEED, "m/s", "km/h"), (MAX_ANGLE, "rad", "degrees"))
+
+
+def _bounds(limits) -> np.ndarray:
+    """|value| bounds per channel; NaN compares False, so finiteness is checked too."""
+    return np.array([np.finfo(np.float32).max if lim is None else lim[0] for lim in limits])
+
+
+_IMU_BOUNDS, _CHASSIS_BOUNDS, _Z_BOUNDS = map(_bounds, (_IMU_LIMITS, _CHASSIS_LIMITS, _Z_LIMITS))
 
 
 def _is_traced(tree) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
 
 
-def _refuse(field: str, mask: np.ndarray, values: np.ndarray, expected: str) -> None:
+def _refuse(field: str, mask: np.ndarray, values: np.ndarray, expected: str,
+            hint: str = "") -> None:
     """Raise naming the first element of ``values`` where ``mask`` holds."""
     if np.any(mask):
         index = tuple(int(i) for i in np.argwhere(mask)[0])
         value = values[index].item()
         shown = f"{value:.6g}" if isinstance(value, float) else value
-        raise ValueError(f"{field}: expected {expected}, got {shown} at index {list(index)}")
+        raise ValueError(f"{field}: expected {expected}, got {shown} at index {list(index)}"
+                         f"{hint}")
+
+
+def _refuse_channels(field: str, values: np.ndarray, names, limits, allow_nan: bool) -> None:
+    for channel, (name, limit) in enumerate(zip(names, limits, strict=True)):
+        column = values[..., channel]
+        label = f"{field}[..., {channel}] ({name})"
+        bad = np.isinf(column) if allow_nan else ~np.isfinite(column)
+        if allow_nan:
+            _refuse(label, bad, column, "finite values or NaN (missing)")
+        else:
+            _refuse(label, bad, column, "finite values",
+                    " (the readers interpolate missing samples; see jaxfuse.io)")
+        if limit is not None:
+            bound, unit, hint = limit
+            _refuse(label, np.abs(column) > bound, column, f"|value| <= {bound:.4g} {unit}",
+                    f" (are the units {hint}?)")
+
+
+def _quality(values: np.ndarray) -> np.ndarray:
+    """NaN (not reported) as 0, inf as -1: valid quality values are then exactly >= 0."""
+    return np.nan_to_num(values, nan=0.0, posinf=-1.0, neginf=-1.0)
 
 
 def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrames, GnssEpochs]:
@@ -433,13 +464,16 @@ def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrame
 
     Works on any leading shape (frames ``[..., T, C]`` or ``[..., N, R, C]``). Traced
     values (inside a caller's ``jit``) are returned unchecked: shapes are checked at trace
-    time by :func:`check_cycles`, and the filters stay finite on any GNSS values.
+    time by :func:`check_cycles`, and the filters stay finite on any GNSS values. A few
+    vectorised comparisons decide that good input is good (tens of microseconds per
+    streaming cycle); only bad input is searched for its first offending element.
 
     Raises:
-      ValueError: naming the field, the index, what was expected and the value: non-finite
-        frames, dt outside (0, MAX_DT], values beyond the physical limits (unit errors),
-        infinite GNSS values, negative std, satellite counts or DOP, solution types outside
-        :class:`SolutionType`, |v| or |psi| of z beyond MAX_SPEED or MAX_ANGLE.
+      ValueError: naming the field and channel, the index, what was expected and the
+        value: non-finite frames, dt outside (0, MAX_DT], values beyond the physical
+        limits (unit errors), infinite GNSS values, negative std, satellite counts or DOP,
+        solution types outside :class:`SolutionType`, |v| or |psi| of z beyond MAX_SPEED
+        or MAX_ANGLE.
 
     Warns:
       InputWarning: available epochs whose x or y is NaN; they become missing epochs.
@@ -447,29 +481,29 @@ def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrame
     if _is_traced((frames, gnss)):
         return frames, gnss
     imu, chassis, dt = (np.asarray(a) for a in frames)
-    _refuse("frames.dt", ~(np.isfinite(dt) & (dt > 0) & (dt <= MAX_DT)), dt,
-            f"finite step lengths in (0, {MAX_DT}] s")
-    for field, values in (("frames.imu", imu), ("frames.chassis", chassis)):
-        _refuse(field, ~np.isfinite(values), values,
-                "finite values (readers interpolate missing samples; see jaxfuse.io)")
-    for field, channels, limit, unit, hint in _FRAME_LIMITS:
-        values = (imu if field == "frames.imu" else chassis)[..., channels]
-        _refuse(f"{field}[..., {channels}]", np.abs(values) > limit, values,
-                f"|value| <= {limit:.4g} {unit} (are the units {hint}?)")
-
-    z, std, sats, dop = (np.asarray(a) for a in gnss[:4])
-    solution_type, available = np.asarray(gnss.solution_type), np.asarray(gnss.available)
-    for field, values in (("gnss.z", z), ("gnss.std", std), ("gnss.num_satellites", sats),
-                          ("gnss.dop", dop)):
-        _refuse(field, np.isinf(values), values, "finite values or NaN (missing)")
-    for field, values in (("gnss.std", std), ("gnss.num_satellites", sats), ("gnss.dop", dop)):
-        _refuse(field, values < 0, values, ">= 0 or NaN (not reported)")
-    _refuse("gnss.z[..., 2]", np.abs(z[..., 2]) > MAX_SPEED, z[..., 2],
-            f"|v| <= {MAX_SPEED:.4g} m/s (are the units km/h?)")
-    _refuse("gnss.z[..., 3]", np.abs(z[..., 3]) > MAX_ANGLE, z[..., 3],
-            f"|psi| <= {MAX_ANGLE:.4g} rad (are the units degrees?)")
-    _refuse("gnss.solution_type", ~np.isin(solution_type, [int(s) for s in SolutionType]),
-            solution_type, f"one of {[int(s) for s in SolutionType]}")
+    z, std, sats, dop, solution_type, available = (np.asarray(a) for a in gnss)
+    quality = (std, sats, dop)
+    good = (
+        np.all(np.abs(imu) <= _IMU_BOUNDS)
+        and np.all(np.abs(chassis) <= _CHASSIS_BOUNDS)
+        and np.all((dt > 0) & (dt <= MAX_DT))
+        and np.all(np.abs(np.where(np.isnan(z), 0.0, z)) <= _Z_BOUNDS)
+        and all(np.all(_quality(q) >= 0) for q in quality)
+        and np.all((solution_type >= min(SolutionType)) & (solution_type <= max(SolutionType)))
+    )
+    if not good:
+        _refuse("frames.dt", ~(np.isfinite(dt) & (dt > 0) & (dt <= MAX_DT)), dt,
+                f"finite step lengths in (0, {MAX_DT}] s")
+        _refuse_channels("frames.imu", imu, IMU_CHANNELS, _IMU_LIMITS, allow_nan=False)
+        _refuse_channels("frames.chassis", chassis, CHASSIS_CHANNELS, _CHASSIS_LIMITS,
+                         allow_nan=False)
+        _refuse_channels("gnss.z", z, STATE_NAMES, _Z_LIMITS, allow_nan=True)
+        for field, values in zip(("gnss.std", "gnss.num_satellites", "gnss.dop"), quality,
+                                 strict=True):
+            _refuse(field, np.isinf(values), values, "finite values or NaN (not reported)")
+            _refuse(field, values < 0, values, ">= 0 or NaN (not reported)")
+        _refuse("gnss.solution_type", ~np.isin(solution_type, [int(s) for s in SolutionType]),
+                solution_type, f"one of {[int(s) for s in SolutionType]}")
 
     lost = available & ~np.isfinite(z[..., :2]).all(-1)
     if np.any(lost):

@@ -25,15 +25,22 @@ def _edit(drive, path: str, index, value):
 BAD_INPUTS = [
     ("frames.dt", 5, 0.0, r"frames.dt: expected finite step lengths in \(0, 1.0\] s, got 0 at"),
     ("frames.dt", 5, -0.01, r"frames.dt: .* got -0.01 at index \[5\]"),
-    ("frames.imu", (7, 5), np.nan, r"frames.imu: expected finite values .* at index \[7, 5\]"),
-    ("frames.imu", (7, 5), 25.0, r"frames.imu\[..., slice\(3, 6.*rad/s.*deg/s"),
-    ("frames.imu", (7, 2), 9810.0, r"frames.imu\[..., slice\(0, 3.*m/s\^2"),
-    ("frames.chassis", (3, 0), 300.0, r"frames.chassis\[..., slice\(0, 5.*<= 100 m/s.*km/h"),
-    ("frames.chassis", (3, 5), 540.0, r"frames.chassis\[..., 5\].*rad.*degrees"),
-    ("frames.chassis", (3, 9), np.inf, r"frames.chassis: expected finite values"),
-    ("gnss.z", (2, 3), 180.0, r"gnss.z\[..., 3\]: expected \|psi\| <= 6.283 rad.*degrees"),
-    ("gnss.z", (2, 2), 300.0, r"gnss.z\[..., 2\]: expected \|v\| <= 100 m/s.*km/h"),
-    ("gnss.z", (2, 0), np.inf, r"gnss.z: expected finite values or NaN"),
+    ("frames.imu", (7, 5), np.nan,
+     r"frames.imu\[..., 5\] \(gz\): expected finite values, got nan at index \[7\]"),
+    ("frames.imu", (7, 5), 25.0,
+     r"frames.imu\[..., 5\] \(gz\): expected \|value\| <= 10 rad/s, got 25 .*deg/s"),
+    ("frames.imu", (7, 2), 9810.0, r"frames.imu\[..., 2\] \(az\): .*m/s\^2, got 9810"),
+    ("frames.chassis", (3, 0), 300.0,
+     r"frames.chassis\[..., 0\] \(speed\): .*<= 100 m/s, got 300 at index \[3\].*km/h"),
+    ("frames.chassis", (3, 5), 540.0,
+     r"frames.chassis\[..., 5\] \(steering_wheel_angle\).*rad, got 540.*degrees"),
+    ("frames.chassis", (3, 9), np.inf,
+     r"frames.chassis\[..., 9\] \(yaw_rate\): expected finite values, got inf"),
+    ("gnss.z", (2, 3), 180.0,
+     r"gnss.z\[..., 3\] \(psi\): expected \|value\| <= 6.283 rad, got 180.*degrees"),
+    ("gnss.z", (2, 2), 300.0, r"gnss.z\[..., 2\] \(v\): expected \|value\| <= 100 m/s.*km/h"),
+    ("gnss.z", (2, 0), np.inf,
+     r"gnss.z\[..., 0\] \(x\): expected finite values or NaN \(missing\), got inf at "),
     ("gnss.std", (2, 0), -1.0, r"gnss.std: expected >= 0 or NaN .* got -1 at index \[2, 0\]"),
     ("gnss.num_satellites", 2, -3.0, r"gnss.num_satellites: expected >= 0"),
     ("gnss.dop", 2, np.inf, r"gnss.dop: expected finite values or NaN"),
@@ -72,12 +79,12 @@ def test_the_filter_entry_points_validate(model, params, clean):
     bad_drive = _edit(clean, "frames.imu", (7, 5), np.nan)
     bad = schema.drive_cycles(bad_drive)
     carry = jf.init_carry(model, clean.initial_state)
-    with pytest.raises(ValueError, match=r"frames.imu: expected finite"):
+    with pytest.raises(ValueError, match=r"frames.imu\[..., 5\] \(gz\): expected finite"):
         jf.make_run(model)(params, carry, bad)
     one = jf.CycleInputs(*jax.tree.map(lambda a: a[0], bad))
-    with pytest.raises(ValueError, match=r"frames.imu: expected finite"):
+    with pytest.raises(ValueError, match=r"frames.imu\[..., 5\] \(gz\): expected finite"):
         jf.make_step(model)(params, carry, one)
-    with pytest.raises(ValueError, match=r"frames.imu: expected finite"):
+    with pytest.raises(ValueError, match=r"frames.imu\[..., 5\] \(gz\): expected finite"):
         run_method(ekf.paper_method(), jax.tree.map(lambda a: a[None], bad_drive))
 
 
