@@ -11,6 +11,14 @@ Compile time is reported apart from the timed calls; figures are medians and 90t
 percentiles over repetitions. Model widths default to the paper's (``configs/paper.py``).
 Methods: the learned filter, both EKFs and Agrobot, each behind the baselines' ``Method``
 interface (untrained weights: the timing does not depend on them).
+
+When torch is importable, ``torch_ours`` rows time the PyTorch reference of the learned
+filter (``benchmarks/torch_reference.py``, eager, on CUDA when torch sees a GPU) at the
+same R: streaming (its ``step`` once per cycle, batch 1) and scan (its ``run`` over the
+cycles in a Python loop, per cycle); "compile s" is 0 for them and the first call's time
+is ``first_call_s``. Before timing, the reference's equality check against jaxfuse is
+printed, and after the table the torch_ours : ours ratio of median times per R; the JSON
+holds both (``torch_equality``, ``torch_ours_to_ours``) and torch's version and threads.
 """
 
 from __future__ import annotations
@@ -33,6 +41,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from jaxfuse import evaluate, nets, schema
 from jaxfuse import filter as jf
 from jaxfuse.baselines import agrobot, ekf
+
+TORCH_AVAILABLE = importlib.util.find_spec("torch") is not None
 
 
 def load_config(path: str):
@@ -126,6 +136,63 @@ def bench_method(name: str, method, r: int, num_cycles: int, repeats: int, batch
     return rows
 
 
+def bench_torch_ours(model, params, r: int, num_cycles: int, repeats: int):
+    """Streaming and scan rows of the PyTorch reference of the learned filter."""
+    import torch
+    import torch_reference as tr
+
+    device = tr.default_device()
+    tm = tr.from_jaxfuse(model, params, device)
+    step, run = tr.make_step(tm), tr.make_run(tm)
+    cycles = tr.to_torch(synthetic_cycles(num_cycles, r), device)
+    one = jax.tree.map(lambda a: a[0], jf.CycleInputs(cycles.frames, cycles.gnss))
+    carry = tr.init_carry(tm, torch.zeros(4, device=device))
+
+    def timed(fn, count):
+        times = np.empty(count)
+        for i in range(count):
+            start = time.perf_counter()
+            fn()
+            tr.synchronize(device)
+            times[i] = time.perf_counter() - start
+        return times
+
+    def streaming():
+        c = carry
+        for _ in range(num_cycles):
+            c, _ = step(c, one)
+            tr.synchronize(device)  # each result ready before the next call, as for jax
+
+    rows = []
+    for mode, fn, first in (("streaming", streaming, lambda: step(carry, one)),
+                            ("scan", lambda: run(carry, cycles), lambda: run(carry, cycles))):
+        first_call_s = float(timed(first, 1)[0])
+        row = _row("torch_ours", mode, r, 1, timed(fn, repeats) / num_cycles, 0.0)
+        row["first_call_s"] = first_call_s
+        rows.append(row)
+    return rows
+
+
+def torch_section(model_config, rates, num_cycles: int, repeats: int, threads: int):
+    """The equality check (printed), the torch_ours rows at each R and the JSON extras."""
+    import torch
+    import torch_reference as tr
+
+    torch.set_num_threads(threads)
+    model = nets.make_model(model_config)
+    equality = tr.check_equality(model, tr.perturbed_params(model))
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, "
+          f"{tr.default_device()}; equality with jaxfuse (20 cycles, R = 20, perturbed "
+          f"untrained weights, missing epochs and NaN components):")
+    print(tr.format_report(equality))
+    params = jf.init_params(model, jax.random.key(0))  # the weights the "ours" rows time
+    rows = [row for r in rates for row in bench_torch_ours(model, params, r, num_cycles,
+                                                           repeats)]
+    extras = {"torch_version": torch.__version__, "torch_threads": torch.get_num_threads(),
+              "torch_device": str(tr.default_device()), "torch_equality": equality}
+    return rows, extras
+
+
 def methods(model_config) -> dict:
     """Every method behind the baselines' interface; untrained weights (same timing)."""
     model = nets.make_model(model_config)
@@ -153,12 +220,15 @@ def main():
     parser.add_argument("--config", default=str(Path(__file__).parents[1] / "configs/paper.py"))
     parser.add_argument("--json", default=None)
     parser.add_argument("--quick", action="store_true", help="fewer repetitions and rates")
+    parser.add_argument("--torch-threads", type=int, default=os.cpu_count(),
+                        help="torch intra-op threads for the torch_ours rows")
     args = parser.parse_args()
 
     rates = (20,) if args.quick else (20, 40, 100)
     repeats = 5 if args.quick else 20
     rows = []
-    for name, method in methods(load_config(args.config)).items():
+    model_config = load_config(args.config)
+    for name, method in methods(model_config).items():
         # Agrobot updates once per 20-frame window by design: R = 20 only.
         for r in rates if name != "agrobot" else (20,):
             full = (1, 64) if name == "agrobot" else (1, 64, 1024)  # its TCN: ~5 s a call
@@ -167,13 +237,30 @@ def main():
                                  batches=batches)
 
     env = environment()
-    print(json.dumps(env))
+    if TORCH_AVAILABLE:  # after the jax rows, so torch's threads never compete with them
+        torch_rows, extras = torch_section(model_config, rates, 100, repeats,
+                                           args.torch_threads)
+        rows += torch_rows
+        env |= extras
+    else:
+        print("torch is not installed: no torch_ours rows (pip install -e '.[torch]')")
+
+    print(json.dumps({k: v for k, v in env.items() if k != "torch_equality"}))  # shown above
     print(f"{'method':<10} {'mode':<10} {'R':>4} {'batch':>6} {'median ms':>10} {'p90 ms':>9} "
           f"{'compile s':>10} {'veh-cycles/s':>13}")
     for row in rows:
         print(f"{row['method']:<10} {row['mode']:<10} {row['R']:>4} {row['batch']:>6} "
               f"{row['ms_per_cycle_median']:>10.4f} {row['ms_per_cycle_p90']:>9.4f} "
               f"{row['compile_s']:>10.2f} {row.get('vehicle_cycles_per_s', float('nan')):>13.0f}")
+    if TORCH_AVAILABLE:
+        median = {(r["method"], r["mode"], r["R"]): r["ms_per_cycle_median"]
+                  for r in rows if r["batch"] == 1}
+        ratios = {mode: {str(r): median["torch_ours", mode, r] / median["ours", mode, r]
+                         for r in rates} for mode in ("streaming", "scan")}
+        env["torch_ours_to_ours"] = ratios
+        for r in rates:
+            print(f"torch_ours : ours at R = {r}: streaming {ratios['streaming'][str(r)]:.2f}, "
+                  f"scan {ratios['scan'][str(r)]:.2f}")
     if args.json:
         Path(args.json).write_text(json.dumps({**env, "results": rows}, indent=2))
 

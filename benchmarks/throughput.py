@@ -1,0 +1,292 @@
+"""Training throughput: the jitted jaxfuse train step against the PyTorch reference's.
+
+    python benchmarks/throughput.py [--config configs/paper.py] [--batches 64 256 1024]
+        [--quick] [--json PATH] [--torch-threads N] [--data-parallel N]
+
+One training step (forward over a batch of 5 s segments with dropout on, the loss,
+backward, clipping and AdamW) at each batch size, for:
+
+* jaxfuse on one device: ``training.make_train_step`` with the state replicated and the
+  batch sharded over a 1-device ``data`` mesh, as ``training.train`` does;
+* jaxfuse data parallel over N devices: every local device when there are several (GPUs,
+  or host devices forced by the caller); on a CPU with one device, this script runs
+  itself again in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+  (it must be set before jax is imported) and merges that run's rows;
+* the PyTorch reference (``benchmarks/torch_reference.py``, on CUDA when torch sees a GPU),
+  when torch is importable.
+
+Segments are simulated train_short segments (``jaxfuse.sim.datasets.generate_split``, the
+data the trainer loads); a batch is a random draw of rows from a pool of them, gathered and
+placed on the mesh as ``training.train`` does per step. The simulator's own rate
+(segments/s of ``generate_split``) is reported beside the training rates, and so is the
+rate of that per-step gather (at the largest batch, one device).
+
+Figures: segments/s and frames/s (frames = segments x prediction steps per segment, 500
+at 100 Hz for 5 s) from the median step time over ``--repeats`` steps after one warm-up
+step; the compile time (``lower().compile()`` of the jitted step) is reported apart.
+Untrained weights, the same on both sides: the time does not depend on them.
+
+torch's threads synchronise at every operation, so on cores shared with other work its
+step can slow down many-fold (on 2 busy cores, 2 threads took 6-12 s a step at batch 64
+where 1 thread took 0.55 s and 2 threads on idle cores 0.40 s): time on idle cores, or
+compare ``--torch-threads 1``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from jaxfuse import filter as jf
+from jaxfuse import nets, schema, training
+from jaxfuse.sim import datasets
+
+TORCH_AVAILABLE = importlib.util.find_spec("torch") is not None
+SCHEDULE_STEPS = 1000  # length of the learning-rate schedule (the rate does not change time)
+
+
+def load_config(path: str):
+    """The full configuration (``get_config()``) of a ``configs/*.py`` file."""
+    spec = importlib.util.spec_from_file_location("config_module", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.get_config()
+
+
+def simulate_pool(config, size: int) -> tuple[schema.Drive, float]:
+    """``size`` train_short segments (numpy, ``[size, ...]``) and the simulator's rate in
+    segments per second (after a small warm-up call, so imports and caches are not timed)."""
+    datasets.generate_split(config.data, "train_short", 0, min(size, 4))
+    start = time.perf_counter()
+    pool = datasets.generate_split(config.data, "train_short", 0, size)
+    return pool, size / (time.perf_counter() - start)
+
+
+def batch_rows(pool_size: int, batch: int, seed: int = 0) -> np.ndarray:
+    """Random pool rows for a batch (with replacement where the batch outgrows the pool)."""
+    return np.random.default_rng(seed).integers(0, pool_size, batch)
+
+
+def _row(impl: str, batch: int, devices: int, step_s: np.ndarray, frames: int, compile_s):
+    median = float(np.median(step_s))
+    return {
+        "impl": impl,
+        "batch": batch,
+        "devices": devices,
+        "segments_per_s": batch / median,
+        "frames_per_s": batch * frames / median,
+        "step_s_median": median,
+        "step_s_min": float(np.min(step_s)),
+        "compile_s": compile_s,
+    }
+
+
+def bench_jaxfuse(config, pool, batches, repeats: int, devices) -> list[dict]:
+    """jaxfuse train-step rows over a ``data`` mesh of ``devices``; each row also gives the
+    rate (segments/s) of gathering its batch from the pool and placing it on the mesh."""
+    model = nets.make_model(config.model)
+    mesh = training.data_mesh(devices)
+    optimizer = training.make_optimizer(config.train, SCHEDULE_STEPS)
+    frames = pool.truth.shape[1]
+    size = pool.truth.shape[0]
+    rows = []
+    for batch in batches:
+        if batch % mesh.size:
+            print(f"  jaxfuse: batch {batch} skipped, not a multiple of {mesh.size} devices")
+            continue
+        # Fresh parameters each time: the step donates its state, and replicating onto a
+        # single device keeps the same buffers, so a reused tree would be deleted.
+        params = jf.init_params(model, jax.random.key(config.seed))
+        state = training.TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params))
+        state = training.replicate(state, mesh)
+        picked = batch_rows(size, batch)
+        start = time.perf_counter()
+        data = training.shard_batch(jax.tree.map(lambda a, p=picked: a[p], pool), mesh)
+        jax.block_until_ready(data)
+        gather_s = time.perf_counter() - start
+
+        train_step = training.make_train_step(model, optimizer, config.loss, config.seed)
+        start = time.perf_counter()
+        compiled = train_step.lower(state, data).compile()
+        compile_s = time.perf_counter() - start
+        state, terms = compiled(state, data)  # warm-up
+        jax.block_until_ready((state, terms))
+        times = np.empty(repeats)
+        for i in range(repeats):
+            start = time.perf_counter()
+            state, terms = compiled(state, data)
+            jax.block_until_ready((state, terms))
+            times[i] = time.perf_counter() - start
+        row = _row("jaxfuse", batch, mesh.size, times, frames, compile_s)
+        row["gather_segments_per_s"] = batch / gather_s
+        rows.append(row)
+        print(f"  jaxfuse devices={mesh.size} batch={batch}: {np.median(times):.3f} s/step, "
+              f"compile {compile_s:.1f} s")
+    return rows
+
+
+def bench_torch(config, pool, batches, repeats: int, device) -> list[dict]:
+    """PyTorch reference train-step rows (one device)."""
+    import torch_reference as tr
+
+    model = nets.make_model(config.model)
+    frames = pool.truth.shape[1]
+    rows = []
+    for batch in batches:
+        tm = tr.from_jaxfuse(model, jf.init_params(model, jax.random.key(config.seed)), device)
+        train_step = tr.make_train_step(tm, config.train, config.loss, SCHEDULE_STEPS)
+        picked = batch_rows(pool.truth.shape[0], batch)
+        data = tr.to_torch(jax.tree.map(lambda a, p=picked: a[p], pool), device)
+        start = time.perf_counter()
+        train_step(data)  # warm-up: allocator and kernel selection
+        tr.synchronize(device)
+        warmup_s = time.perf_counter() - start
+        times = np.empty(repeats)
+        for i in range(repeats):
+            start = time.perf_counter()
+            train_step(data)
+            tr.synchronize(device)
+            times[i] = time.perf_counter() - start
+        row = _row("torch", batch, 1, times, frames, None)
+        row["warmup_step_s"] = warmup_s
+        rows.append(row)
+        print(f"  torch batch={batch}: {np.median(times):.3f} s/step")
+    return rows
+
+
+def data_parallel_subprocess(args, count: int) -> tuple[list[dict], dict]:
+    """This script again with ``count`` forced host devices; its rows and environment."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = (
+        f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={count}".strip()
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "rows.json"
+        command = [sys.executable, __file__, "--config", args.config, "--repeats",
+                   str(args.repeats), "--pool", str(args.pool), "--json", str(out),
+                   "--devices", str(count), "--batches", *map(str, args.batches)]
+        subprocess.run(command, env=env, check=True)
+        result = json.loads(out.read_text())
+    return result["results"], {"data_parallel_xla_flags": env["XLA_FLAGS"]}
+
+
+def environment(torch_device) -> dict:
+    """Device, versions, cores and flags; torch's too unless ``torch_device`` is None."""
+    env = {
+        "device": str(jax.devices()[0].device_kind),
+        "platform": jax.default_backend(),
+        "device_count": jax.device_count(),
+        "jax_version": jax.__version__,
+        "python": platform.python_version(),
+        "cpu_count": os.cpu_count(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+    if torch_device is not None:
+        import torch
+
+        env |= {"torch_version": torch.__version__, "torch_threads": torch.get_num_threads(),
+                "torch_device": str(torch_device)}
+    return env
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=str(Path(__file__).parents[1] / "configs/paper.py"))
+    parser.add_argument("--batches", type=int, nargs="+", default=None,
+                        help="batch sizes (default 64 256 1024; 64 with --quick)")
+    parser.add_argument("--repeats", type=int, default=None,
+                        help="timed steps per row (default 3; 2 with --quick)")
+    parser.add_argument("--pool", type=int, default=None,
+                        help="simulated segments batches are drawn from (default 256; 64 quick)")
+    parser.add_argument("--quick", action="store_true", help="one batch size, fewer steps")
+    parser.add_argument("--json", default=None, help="write the results here")
+    parser.add_argument("--data-parallel", type=int, default=2,
+                        help="forced host devices for the data-parallel rows on a CPU (0: none)")
+    parser.add_argument("--torch-threads", type=int, default=os.cpu_count(),
+                        help="torch intra-op threads (default: every core)")
+    parser.add_argument("--devices", type=int, default=None,
+                        help="(internal) only jaxfuse over this many devices: the subprocess")
+    args = parser.parse_args()
+    args.batches = args.batches or ([64] if args.quick else [64, 256, 1024])
+    args.repeats = args.repeats or (2 if args.quick else 3)
+    args.pool = args.pool or (64 if args.quick else 256)
+    config = load_config(args.config)
+    pool, data_rate = simulate_pool(config, args.pool)
+
+    if args.devices is not None:  # the data-parallel subprocess
+        if jax.device_count() < args.devices:
+            raise SystemExit(f"--devices {args.devices}: only {jax.device_count()} devices")
+        rows = bench_jaxfuse(config, pool, args.batches, args.repeats,
+                                jax.devices()[: args.devices])
+        Path(args.json).write_text(json.dumps({"results": rows}))
+        return
+
+    torch_device = None
+    if TORCH_AVAILABLE:
+        import torch
+        import torch_reference as tr
+
+        torch.set_num_threads(args.torch_threads)
+        torch_device = tr.default_device()
+    env = environment(torch_device)
+    print(json.dumps(env))
+    print(f"simulator: {data_rate:.1f} segments/s ({args.pool} train_short segments)")
+
+    print("jaxfuse, one device:")
+    rows = bench_jaxfuse(config, pool, args.batches, args.repeats, jax.devices()[:1])
+    gather_rate = max(rows, key=lambda r: r["batch"])["gather_segments_per_s"]
+    if jax.device_count() > 1:
+        print(f"jaxfuse, data parallel over {jax.device_count()} devices:")
+        rows += bench_jaxfuse(config, pool, args.batches, args.repeats, jax.devices())
+    elif jax.default_backend() == "cpu" and args.data_parallel > 1:
+        print(f"jaxfuse, data parallel over {args.data_parallel} forced host devices "
+              f"(subprocess):")
+        parallel_rows, extra = data_parallel_subprocess(args, args.data_parallel)
+        rows += parallel_rows
+        env |= extra
+    else:
+        print("jaxfuse, data parallel: skipped (one device)")
+    if TORCH_AVAILABLE:
+        print(f"torch, {torch_device}, {torch.get_num_threads()} threads:")
+        rows += bench_torch(config, pool, args.batches, args.repeats, torch_device)
+    else:
+        print("torch: not installed, rows skipped (pip install -e '.[torch]')")
+
+    frames = pool.truth.shape[1]
+    print(f"\nsimulator {data_rate:.1f} segments/s ({data_rate * frames:,.0f} frames/s); "
+          f"per-step batch gather {gather_rate:,.0f} segments/s")
+    print(f"{'impl':<8} {'devices':>7} {'batch':>6} {'segments/s':>11} {'frames/s':>11} "
+          f"{'s/step':>8} {'compile s':>10}")
+    for row in rows:
+        compile_s = "" if row["compile_s"] is None else f"{row['compile_s']:.1f}"
+        print(f"{row['impl']:<8} {row['devices']:>7} {row['batch']:>6} "
+              f"{row['segments_per_s']:>11.1f} {row['frames_per_s']:>11,.0f} "
+              f"{row['step_s_median']:>8.3f} {compile_s:>10}")
+    jax_single = {r["batch"]: r for r in rows if r["impl"] == "jaxfuse" and r["devices"] == 1}
+    ratios = {str(r["batch"]): jax_single[r["batch"]]["step_s_median"] / r["step_s_median"]
+              for r in rows if r["impl"] == "torch" and r["batch"] in jax_single}
+    for batch, ratio in ratios.items():
+        print(f"torch : jaxfuse (one device) segments/s at batch {batch}: {ratio:.2f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(
+            {**env, "results": rows, "data_segments_per_s": data_rate,
+             "data_gather_segments_per_s": gather_rate, "frames_per_segment": frames,
+             "torch_to_jaxfuse_segments_per_s": ratios}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
