@@ -110,46 +110,92 @@ def init_carry(model: FusionModel, initial_state: chex.Array) -> FilterCarry:
     )
 
 
-def cycle(
+class InputFeatures(NamedTuple):
+    """What the networks compute from the inputs alone, before the recurrence; the filter
+    computes it for every cycle at once (``[N, ...]``), as large batched matmuls.
+
+    Attributes:
+      delta_u: ``[N, R, 3]`` MotionNet's control corrections (``eq:apply_res``).
+      windows: ``[N, m, F]`` the last m motion features at each epoch, oldest first.
+      projected_windows: ``[N, encoder]`` each window's share of FusionNet's encoder.
+      measurement_encoding: ``[N, Dh]`` MeasurementNet's dense layers on each epoch.
+    """
+
+    delta_u: chex.Array
+    windows: chex.Array
+    projected_windows: chex.Array
+    measurement_encoding: chex.Array
+
+
+def motion_windows(model: FusionModel, previous: chex.Array, q: chex.Array) -> chex.Array:
+    """FusionNet's Q window at each epoch: the last m motion features up to it.
+
+    Args:
+      previous: ``[m, F]`` the window before the first cycle (the carry's).
+      q: ``[N, R, F]`` motion features of every frame.
+
+    Returns:
+      ``[N, m, F]``; with R >= m each window lies inside its own cycle.
+    """
+    num_cycles, r, _ = q.shape
+    m = model.motion_window
+    if r >= m:
+        return q[:, r - m :]
+    sequence = jnp.concatenate([previous, q.reshape(num_cycles * r, -1)], axis=0)
+    index = (jnp.arange(1, num_cycles + 1) * r)[:, None] + jnp.arange(m)[None, :]
+    return sequence[index]
+
+
+def input_features(
+    model: FusionModel,
+    params: chex.ArrayTree,
+    carry: FilterCarry,
+    cycles: schema.Cycles,
+    dropout_rng: chex.PRNGKey | None = None,
+) -> InputFeatures:
+    """Run the non-recurrent networks over every frame and epoch of ``cycles`` at once.
+
+    MotionNet reads each frame (``jax.vmap`` over the prediction windows, the R frames of
+    a window as one batch), MeasurementNet's dense layers each epoch's frame and quality, and the
+    window block of FusionNet's encoder each cycle's window: none depends on the state,
+    so nothing of this runs inside the scan.
+    """
+    deterministic = dropout_rng is None
+    rngs = (lambda i: None) if deterministic else (
+        lambda i: {"dropout": jax.random.fold_in(dropout_rng, i)}
+    )
+    frames = cycles.frames
+    # One prediction window per vmapped call; its R frames go through as one batch.
+    motion = jax.vmap(
+        lambda imu, ch, key: model.apply(params, imu, ch, deterministic, method="motion",
+                                         rngs=None if key is None else {"dropout": key}),
+    )
+    keys = None
+    if not deterministic:
+        keys = jax.random.split(jax.random.fold_in(dropout_rng, 0), frames.dt.shape[0])
+    delta_u, q = motion(frames.imu, frames.chassis, keys)
+    windows = motion_windows(model, carry.motion_window, q)
+    projected = model.apply(params, windows, method="project_window")
+    encoding = model.apply(params, frames.imu[:, -1], frames.chassis[:, -1], cycles.gnss,
+                           deterministic, method="encode_measurement", rngs=rngs(1))
+    return InputFeatures(delta_u, windows, projected, encoding)
+
+
+def _update(
     model: FusionModel,
     params: chex.ArrayTree,
     carry: FilterCarry,
     inputs: CycleInputs,
-    dropout_rng: chex.PRNGKey | None = None,
+    features: InputFeatures,
+    dropout_rng: chex.PRNGKey | None,
 ) -> tuple[FilterCarry, FilterOutputs]:
-    """One filter cycle for one vehicle.
-
-    Args:
-      model: the networks (static).
-      params: their parameters.
-      carry: :class:`FilterCarry`.
-      inputs: frames ``[R, ...]`` and one epoch.
-      dropout_rng: a key for training (dropout on), or None for evaluation.
-
-    Returns:
-      (the next carry, :class:`FilterOutputs` of this cycle).
-    """
+    """The recurrent part of one cycle: the R motion steps, the LSTMs and the update.
+    ``features`` are this cycle's (no N axis)."""
     deterministic = dropout_rng is None
     frames, gnss = inputs.frames, inputs.gnss
-    schema.check_cycles(jax.tree.map(lambda a: a[None], schema.Cycles(frames, gnss)))
-    num_steps = frames.dt.shape[-1]
-
-    if deterministic:
-        motion = jax.vmap(lambda imu, ch: model.apply(params, imu, ch, method="motion"))
-        delta_u, q = motion(frames.imu, frames.chassis)
-    else:
-        keys = jax.random.split(jax.random.fold_in(dropout_rng, 0), num_steps)
-        motion = jax.vmap(
-            lambda imu, ch, key: model.apply(
-                params, imu, ch, False, method="motion", rngs={"dropout": key}
-            )
-        )
-        delta_u, q = motion(frames.imu, frames.chassis, keys)
-
-    u_hat = schema.control_from_frames(frames) + delta_u  # eq:apply_res
+    u_hat = schema.control_from_frames(frames) + features.delta_u  # eq:apply_res
     predicted = physics.rollout(carry.state, u_hat, frames.dt)
     x_pred = predicted[-1]
-    window = jnp.concatenate([carry.motion_window, q], axis=0)[-model.motion_window :]
 
     x_measured = schema.state_at_fix(predicted, model.gnss_delay_steps)
     available = gnss.available
@@ -159,27 +205,18 @@ def cycle(
     c = jnp.asarray(model.innovation_scale, jnp.float32)
     r_tilde = physics.normalize_innovation(r, c)
 
-    meas_rngs = None if deterministic else {"dropout": jax.random.fold_in(dropout_rng, 1)}
-    fuse_rngs = None if deterministic else {"dropout": jax.random.fold_in(dropout_rng, 2)}
     meas_lstm, feature, logits = model.apply(
-        params,
-        carry.measurement_lstm,
-        frames.imu[-1],
-        frames.chassis[-1],
-        gnss,
-        deterministic,
-        method="measure",
-        rngs=meas_rngs,
+        params, carry.measurement_lstm, features.measurement_encoding, method="measure"
     )
     fusion_lstm, o = model.apply(
         params,
         carry.fusion_lstm,
         feature,
-        window,
+        features.projected_windows,
         r_tilde,
         deterministic,
         method="fuse",
-        rngs=fuse_rngs,
+        rngs=None if deterministic else {"dropout": dropout_rng},
     )
     x_upd = jnp.where(available, physics.gated_update(x_pred, o, r), x_pred)
 
@@ -188,7 +225,7 @@ def cycle(
 
     next_carry = FilterCarry(
         state=x_upd,
-        motion_window=window,
+        motion_window=features.windows,
         measurement_lstm=hold(meas_lstm, carry.measurement_lstm),
         fusion_lstm=hold(fusion_lstm, carry.fusion_lstm),
     )
@@ -203,7 +240,8 @@ def run(
     cycles: schema.Cycles,
     dropout_rng: chex.PRNGKey | None = None,
 ) -> tuple[FilterCarry, FilterOutputs]:
-    """The filter over N cycles of one vehicle, as one ``lax.scan``.
+    """The filter over N cycles of one vehicle: the non-recurrent networks over all
+    cycles at once (:func:`input_features`), then one ``lax.scan`` of the recurrence.
 
     Args:
       model: the networks (static under jit).
@@ -221,13 +259,44 @@ def run(
             f"run is for one vehicle (vmap it over vehicles): expected frames.dt [N, R] and "
             f"carry.state [4], got {list(cycles.frames.dt.shape)} and {list(carry.state.shape)}"
         )
-    keys = None if dropout_rng is None else jax.random.split(dropout_rng, num_cycles)
+    features = input_features(model, params, carry, cycles, dropout_rng)
+    keys = None
+    if dropout_rng is not None:
+        keys = jax.random.split(jax.random.fold_in(dropout_rng, 2), num_cycles)
 
     def body(carry, xs):
-        inputs, key = xs
-        return cycle(model, params, carry, inputs, key)
+        inputs, cycle_features, key = xs
+        return _update(model, params, carry, inputs, cycle_features, key)
 
-    return jax.lax.scan(body, carry, (CycleInputs(cycles.frames, cycles.gnss), keys))
+    xs = (CycleInputs(cycles.frames, cycles.gnss), features, keys)
+    if num_cycles == 1:  # the streaming step: no loop
+        carry, outputs = body(carry, jax.tree.map(lambda a: a[0], xs))
+        return carry, jax.tree.map(lambda a: a[None], outputs)
+    return jax.lax.scan(body, carry, xs)
+
+
+def cycle(
+    model: FusionModel,
+    params: chex.ArrayTree,
+    carry: FilterCarry,
+    inputs: CycleInputs,
+    dropout_rng: chex.PRNGKey | None = None,
+) -> tuple[FilterCarry, FilterOutputs]:
+    """One filter cycle for one vehicle (:func:`run` over a single cycle).
+
+    Args:
+      model: the networks (static).
+      params: their parameters.
+      carry: :class:`FilterCarry`.
+      inputs: frames ``[R, ...]`` and one epoch.
+      dropout_rng: a key for training (dropout on), or None for evaluation.
+
+    Returns:
+      (the next carry, :class:`FilterOutputs` of this cycle).
+    """
+    cycles = schema.Cycles(*jax.tree.map(lambda a: a[None], tuple(inputs)))
+    carry, outputs = run(model, params, carry, cycles, dropout_rng)
+    return carry, jax.tree.map(lambda a: a[0], outputs)
 
 
 # Module-level jits with the model static: every make_step / make_run / run_chunked of

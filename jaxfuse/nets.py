@@ -81,17 +81,26 @@ class MotionNet(nn.Module):
 
 
 class MeasurementNet(nn.Module):
-    """``eq:meas_net``: R = N([I_i, I_c, I_g]): four dense layers, then an LSTM."""
+    """``eq:meas_net``: R = N([I_i, I_c, I_g]): four dense layers, then an LSTM.
+
+    Split in two because only the LSTM is recurrent: :meth:`encode` (the dense layers)
+    reads one epoch's inputs alone, so the filter runs it for every epoch of a drive at
+    once; :meth:`step` is the LSTM cell inside the recurrence.
+    """
 
     hidden: Sequence[int]
     lstm: int
     dropout: float
 
-    @nn.compact
-    def __call__(self, carry: LstmCarry, x: chex.Array, deterministic: bool):
-        x, _ = MLP(self.hidden, self.dropout)(x, deterministic)
-        carry, feature = nn.OptimizedLSTMCell(self.lstm)(carry, x)
-        return carry, feature
+    def setup(self):
+        self.encoder = MLP(self.hidden, self.dropout)
+        self.cell = nn.OptimizedLSTMCell(self.lstm)
+
+    def encode(self, x: chex.Array, deterministic: bool) -> chex.Array:
+        return self.encoder(x, deterministic)[0]
+
+    def step(self, carry: LstmCarry, encoded: chex.Array) -> tuple[LstmCarry, chex.Array]:
+        return self.cell(carry, encoded)
 
 
 class MeasurementClassifier(nn.Module):
@@ -109,7 +118,12 @@ class FusionNet(nn.Module):
     """``eq:fusion_net``: o_n = F(R_n, Q window, tilde r_n, V_{n-1}).
 
     A one-layer MLP encoder, an LSTM and a three-layer MLP decoder (two hidden layers and
-    the output layer).
+    the output layer). The encoder's dense layer over [R_n, window, tilde r_n] is held as
+    two blocks of one matrix: the window's block (:meth:`project_window`) depends on the
+    inputs alone, so the filter applies it to every cycle's window at once, outside the
+    recurrence; :meth:`step` adds the other block's product and runs the rest. Each block
+    is initialised with the variance of the whole layer (lecun normal over its full
+    fan-in), so the split changes nothing but the order of the sums.
     """
 
     encoder: int
@@ -117,23 +131,47 @@ class FusionNet(nn.Module):
     decoder: Sequence[int]
     dropout: float
     gain_logit_init: float
+    window_size: int  # m * F: the flattened window's width
+    step_inputs: int  # Dm + 4: R_n and tilde r_n
 
-    @nn.compact
-    def __call__(self, carry: LstmCarry, x: chex.Array, deterministic: bool):
-        x, _ = MLP((self.encoder,), self.dropout)(x, deterministic)
-        carry, h = nn.OptimizedLSTMCell(self.lstm)(carry, x)
-        h, _ = MLP(self.decoder, self.dropout)(h, deterministic)
-        o = nn.Dense(
+    def setup(self):
+        fan_in = self.window_size + self.step_inputs
+
+        def block_init(width):
+            return nn.initializers.variance_scaling(width / fan_in, "fan_in", "truncated_normal")
+
+        self.window_block = nn.Dense(
+            self.encoder, use_bias=False, kernel_init=block_init(self.window_size)
+        )
+        self.step_block = nn.Dense(self.encoder, kernel_init=block_init(self.step_inputs))
+        self.encoder_dropout = nn.Dropout(self.dropout)
+        self.cell = nn.OptimizedLSTMCell(self.lstm)
+        self.decoder_mlp = MLP(self.decoder, self.dropout)
+        self.output = nn.Dense(
             schema.STATE_DIM,
             kernel_init=nn.initializers.zeros,
             bias_init=nn.initializers.constant(self.gain_logit_init),
-        )(h)
-        return carry, o
+        )
+
+    def project_window(self, window: chex.Array) -> chex.Array:
+        """The window's share of the encoder: ``[..., m * F] -> [..., encoder]``."""
+        return self.window_block(window)
+
+    def step(self, carry: LstmCarry, x: chex.Array, projected_window: chex.Array,
+             deterministic: bool) -> tuple[LstmCarry, chex.Array]:
+        """x: ``[..., Dm + 4]`` = [R_n, tilde r_n]; returns (carry, o ``[..., 4]``)."""
+        hidden = nn.relu(self.step_block(x) + projected_window)
+        hidden = self.encoder_dropout(hidden, deterministic=deterministic)
+        carry, h = self.cell(carry, hidden)
+        h, _ = self.decoder_mlp(h, deterministic)
+        return carry, self.output(h)
 
 
 class FusionModel(nn.Module):
-    """The four networks and their fixed input scales. The filter calls its methods
-    ``motion``, ``measure`` and ``fuse`` through ``apply``.
+    """The four networks and their fixed input scales. The filter calls them through
+    ``apply`` in two groups: what reads the inputs alone, for every frame and epoch of a
+    drive at once (``motion``, ``encode_measurement``, ``project_window``), and what runs
+    inside the recurrence (``measure``, ``fuse``).
 
     Attributes:
       imu_scale: ``(6,)`` divisor per IMU channel.
@@ -177,6 +215,8 @@ class FusionModel(nn.Module):
             self.fusion_decoder,
             self.dropout,
             self.gain_logit_init,
+            window_size=self.motion_window * self.motion_feature_dim,
+            step_inputs=self.measurement_lstm + schema.STATE_DIM,
         )
 
     @property
@@ -194,60 +234,56 @@ class FusionModel(nn.Module):
         ``[..., 3]``, Q ``[..., F]``)."""
         return self.motion_net(self._frame_inputs(imu, chassis), deterministic)
 
-    def measure(
-        self,
-        carry: LstmCarry,
-        imu: chex.Array,
-        chassis: chex.Array,
-        gnss: schema.GnssEpochs,
-        deterministic: bool = True,
-    ):
-        """MeasurementNet and the classifier on one epoch.
+    def encode_measurement(self, imu: chex.Array, chassis: chex.Array,
+                           gnss: schema.GnssEpochs, deterministic: bool = True) -> chex.Array:
+        """MeasurementNet's dense layers on epochs: the frame at the epoch (imu ``[..., 6]``,
+        chassis ``[..., 10]``) and its GNSS quality -> ``[..., measurement_hidden[-1]]``."""
+        x = jnp.concatenate(
+            [self._frame_inputs(imu, chassis), gnss_quality_inputs(gnss)], axis=-1
+        )
+        return self.measurement_net.encode(x, deterministic)
 
-        Args:
-          carry: MeasurementNet LSTM state.
-          imu, chassis: the frame at the epoch, ``[..., 6]`` and ``[..., 10]``.
-          gnss: one epoch (arrays without the N axis).
+    def project_window(self, motion_window: chex.Array) -> chex.Array:
+        """The Q window's share of FusionNet's encoder: ``[..., m, F] -> [..., encoder]``."""
+        return self.fusion_net.project_window(
+            motion_window.reshape(*motion_window.shape[:-2], -1)
+        )
+
+    def measure(self, carry: LstmCarry, encoded: chex.Array):
+        """MeasurementNet's LSTM and the classifier on one epoch's encoding.
 
         Returns:
           (carry, R ``[..., measurement_lstm]``, validity logits ``[..., 3]``).
         """
-        x = jnp.concatenate(
-            [self._frame_inputs(imu, chassis), gnss_quality_inputs(gnss)], axis=-1
-        )
-        carry, feature = self.measurement_net(carry, x, deterministic)
+        carry, feature = self.measurement_net.step(carry, encoded)
         return carry, feature, self.classifier(feature)
 
     def fuse(
         self,
         carry: LstmCarry,
         measurement_feature: chex.Array,
-        motion_window: chex.Array,
+        projected_window: chex.Array,
         normalized_innovation: chex.Array,
         deterministic: bool = True,
     ):
-        """FusionNet: (carry, R ``[..., Dm]``, Q window ``[..., m, F]``, tilde r ``[..., 4]``)
-        -> (carry, o ``[..., 4]``)."""
-        window = motion_window.reshape(*motion_window.shape[:-2], -1)
-        x = jnp.concatenate([measurement_feature, window, normalized_innovation], axis=-1)
-        return self.fusion_net(carry, x, deterministic)
+        """FusionNet: (carry, R ``[..., Dm]``, projected window ``[..., encoder]``, tilde r
+        ``[..., 4]``) -> (carry, o ``[..., 4]``)."""
+        x = jnp.concatenate([measurement_feature, normalized_innovation], axis=-1)
+        return self.fusion_net.step(carry, x, projected_window, deterministic)
 
     def __call__(self, imu, chassis, gnss: schema.GnssEpochs, deterministic: bool = True):
         """Touches every network once (used by ``init``); shapes of a single frame."""
         _, q = self.motion(imu, chassis, deterministic)
-        _, feature, _ = self.measure(
-            self.initial_lstm_carry(self.measurement_lstm, imu.shape[:-1]),
-            imu,
-            chassis,
-            gnss,
-            deterministic,
-        )
-        window = jnp.broadcast_to(q[..., None, :], (*q.shape[:-1], self.motion_window, q.shape[-1]))
+        encoded = self.encode_measurement(imu, chassis, gnss, deterministic)
+        batch = imu.shape[:-1]
+        _, feature, _ = self.measure(self.initial_lstm_carry(self.measurement_lstm, batch),
+                                     encoded)
+        window = jnp.broadcast_to(q[..., None, :], (*batch, self.motion_window, q.shape[-1]))
         return self.fuse(
-            self.initial_lstm_carry(self.fusion_lstm, imu.shape[:-1]),
+            self.initial_lstm_carry(self.fusion_lstm, batch),
             feature,
-            window,
-            jnp.zeros((*imu.shape[:-1], schema.STATE_DIM)),
+            self.project_window(window),
+            jnp.zeros((*batch, schema.STATE_DIM)),
             deterministic,
         )
 

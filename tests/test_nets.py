@@ -15,14 +15,36 @@ def test_parameter_shapes_follow_the_paper_structure(model, params):
     assert len(motion) == 7  # seven hidden layers
     assert motion["Dense_4"]["kernel"].shape[-1] == model.motion_feature_dim  # Q at the fifth
     assert p["motion_net"]["Dense_0"]["kernel"].shape == (8, 3)  # delta u
-    assert len(p["measurement_net"]["MLP_0"]) == 4  # four linear layers, then the LSTM
-    assert "OptimizedLSTMCell_0" in p["measurement_net"]
+    assert len(p["measurement_net"]["encoder"]) == 4  # four linear layers, then the LSTM
+    assert "cell" in p["measurement_net"]
     assert len(p["classifier"]) == 2  # two linear layers
     fusion = p["fusion_net"]
-    assert len(fusion["MLP_0"]) == 1 and len(fusion["MLP_1"]) == 2  # encoder; decoder hidden
-    encoder_in = fusion["MLP_0"]["Dense_0"]["kernel"].shape[0]
-    assert encoder_in == model.measurement_lstm + 20 * model.motion_feature_dim + 4
-    assert fusion["Dense_0"]["kernel"].shape[-1] == 4  # o
+    # The encoder's one dense layer, as its window block and the rest; then the decoder.
+    window_in = fusion["window_block"]["kernel"].shape[0]
+    step_in = fusion["step_block"]["kernel"].shape[0]
+    assert window_in + step_in == model.measurement_lstm + 20 * model.motion_feature_dim + 4
+    assert "bias" not in fusion["window_block"]
+    assert len(fusion["decoder_mlp"]) == 2 and "cell" in fusion
+    assert fusion["output"]["kernel"].shape[-1] == 4  # o
+
+
+def test_split_encoder_equals_one_dense_layer_over_the_concatenation(model, params):
+    """FusionNet's encoder in two blocks is the paper's single layer over [R, window, r]."""
+    fusion = params["params"]["fusion_net"]
+    rng = np.random.default_rng(0)
+    feature = rng.normal(size=model.measurement_lstm).astype(np.float32)
+    window = rng.normal(size=(20, model.motion_feature_dim)).astype(np.float32)
+    r = rng.normal(size=4).astype(np.float32)
+    kernel = np.concatenate([fusion["step_block"]["kernel"][: model.measurement_lstm],
+                             fusion["window_block"]["kernel"],
+                             fusion["step_block"]["kernel"][model.measurement_lstm :]])
+    single = np.maximum(np.concatenate([feature, window.ravel(), r]) @ kernel
+                        + fusion["step_block"]["bias"], 0.0)
+    split = model.apply(params, {"feature": feature, "window": window, "r": r},
+                        method=lambda m, x: jax.nn.relu(
+                            m.fusion_net.step_block(jnp.concatenate([x["feature"], x["r"]]))
+                            + m.project_window(x["window"])))
+    np.testing.assert_allclose(split, single, rtol=1e-5, atol=1e-5)
 
 
 def test_untrained_model_is_dead_reckoning_with_configured_gain(model):
@@ -31,9 +53,10 @@ def test_untrained_model_is_dead_reckoning_with_configured_gain(model):
     np.testing.assert_array_equal(delta_u, 0.0)
     assert q.shape == (model.motion_feature_dim,)
     carry = model.initial_lstm_carry(model.fusion_lstm)
+    window = model.apply(params, jnp.ones((20, model.motion_feature_dim)),
+                         method="project_window")
     _, o = model.apply(
-        params, carry, jnp.ones(model.measurement_lstm), jnp.ones((20, model.motion_feature_dim)),
-        jnp.ones(4), method="fuse",
+        params, carry, jnp.ones(model.measurement_lstm), window, jnp.ones(4), method="fuse"
     )
     np.testing.assert_allclose(o, model.gain_logit_init)
 
