@@ -55,11 +55,15 @@ def load_config(path: str):
 
 
 def synthetic_cycles(num_cycles: int, r: int, batch: int | None = None, seed: int = 0):
-    """Plausible inputs of the right shapes (values do not change the timing)."""
+    """Plausible inputs of the right shapes, within the validation's physical limits
+    (values do not change the timing)."""
     rng = np.random.default_rng(seed)
     lead = () if batch is None else (batch,)
     imu = rng.normal(0, 0.1, (*lead, num_cycles, r, schema.IMU_DIM)).astype(np.float32)
-    chassis = rng.normal(10, 1, (*lead, num_cycles, r, schema.CHASSIS_DIM)).astype(np.float32)
+    chassis = rng.normal(0, 1, (*lead, num_cycles, r, schema.CHASSIS_DIM)).astype(np.float32)
+    chassis[..., : schema.CHASSIS_STEERING] += 10.0  # speed and wheel speeds, m/s
+    chassis[..., schema.CHASSIS_STATIONARY] = 0.0
+    chassis[..., schema.CHASSIS_YAW_RATE] = imu[..., schema.IMU_GZ]
     dt = np.full((*lead, num_cycles, r), 0.01, np.float32)
     gnss = schema.GnssEpochs(
         z=rng.normal(0, 1, (*lead, num_cycles, 4)).astype(np.float32),

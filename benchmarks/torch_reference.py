@@ -18,10 +18,10 @@ the filter's computation and takes its inputs as given: host-side checks that ja
 entry points run before the jitted filter are not repeated here.
 
 * :func:`from_jaxfuse` builds the torch model and copies a jaxfuse ``params`` pytree into
-  it (a Dense kernel ``[in, out]`` is a Linear weight ``[out, in]``; flax's
-  ``OptimizedLSTMCell`` has the gate order i, f, g, o of ``torch.nn.LSTMCell`` and the
-  same equations, with one bias on the recurrent side: it becomes ``bias_hh`` and
-  ``bias_ih`` stays zero and frozen).
+  it (a Dense kernel ``[in, out]`` is a Linear weight ``[out, in]``; jaxfuse's
+  ``FusedLSTMCell`` stacks its gates in the order i, f, g, o of ``torch.nn.LSTMCell``,
+  with the same equations and one bias: it becomes ``bias_hh`` and ``bias_ih`` stays zero
+  and frozen).
 * :func:`make_step` is the streaming step (one cycle, R predictions and one update, batch
   1, evaluation mode); :func:`make_run` runs many cycles in a Python loop.
 * :func:`make_train_step` is one training step on a batch of segments: the filter in
@@ -34,12 +34,14 @@ entry points run before the jitted filter are not repeated here.
 
 Where it differs from jaxfuse, and why:
 
-* MotionNet and the GNSS quality inputs depend on no carried state, so :func:`run`
-  computes them for all cycles in one batched call before the recurrent loop (what an
-  eager implementation does instead of many small calls; jaxfuse calls them inside its
-  scan, where XLA compiles them either way). The results are the same.
-* Dropout draws its own masks (torch's generator, not jax's keys): same rate and
-  scaling, different samples, so training steps agree in distribution, not bit for bit.
+* Like jaxfuse, :func:`run` computes what depends on no carried state (MotionNet, the
+  GNSS quality inputs) for all cycles in one batched call before the recurrent loop;
+  FusionNet's encoder stays one Linear over [R_n, window, tilde r_n], which jaxfuse holds
+  as two blocks of the same matrix (:func:`load_params` joins them). The results are the
+  same.
+* Dropout draws its own masks (torch's generator, not jax's bytes): the same rate
+  (rounded to 1/256 as ``nets.ByteDropout`` does) and scaling, different samples, so
+  training steps agree in distribution, not bit for bit.
 * Clipping uses ``torch.nn.utils.clip_grad_norm_``, which scales by max / (norm + 1e-6)
   where optax scales by max / norm: a relative difference of 1e-6 / norm in the clipped
   gradient. Everything else in the loss and the optimiser is the same formula.
@@ -216,7 +218,7 @@ class MLP(nn.Module):
         super().__init__()
         widths = (in_features, *hidden)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
-        self.dropout = nn.Dropout(dropout)
+        self.dropout = nn.Dropout(round(dropout * 256) / 256)  # nets.ByteDropout's rate
         self.tap = tap
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -244,7 +246,7 @@ class MotionNet(nn.Module):
 
 
 def _lstm_cell(in_features: int, hidden: int) -> nn.LSTMCell:
-    """flax's OptimizedLSTMCell as a torch cell: its only bias lives in ``bias_hh``; the
+    """jaxfuse's FusedLSTMCell as a torch cell: its only bias lives in ``bias_hh``; the
     input-side bias is kept at zero and frozen so training does not add a second one."""
     cell = nn.LSTMCell(in_features, hidden)
     with torch.no_grad():
@@ -320,6 +322,7 @@ class TorchFusionModel(nn.Module):
         frame_dim = schema.IMU_DIM + schema.CHASSIS_DIM
         feature = model.motion_hidden[model.motion_feature_layer]
         self.motion_window = model.motion_window
+        self.motion_feature_dim = feature
         self.gnss_delay_steps = model.gnss_delay_steps
         scales = (*model.imu_scale, *model.chassis_scale)
         self.register_buffer("frame_scale", torch.tensor(scales, dtype=torch.float32))
@@ -363,25 +366,27 @@ def _dense_layers(tm: TorchFusionModel) -> list[tuple[tuple[str, ...], nn.Linear
     pairs = [(("motion_net", "MLP_0", f"Dense_{i}"), layer)
              for i, layer in enumerate(tm.motion_net.mlp.layers)]
     pairs.append((("motion_net", "Dense_0"), tm.motion_net.out))
-    pairs += [(("measurement_net", "MLP_0", f"Dense_{i}"), layer)
+    pairs += [(("measurement_net", "encoder", f"Dense_{i}"), layer)
               for i, layer in enumerate(tm.measurement_net.mlp.layers)]
     # flax names submodules in construction order, and nets.MeasurementClassifier writes
     # nn.Dense(3)(nn.relu(nn.Dense(hidden)(x))): the output layer is built first (Dense_0).
     pairs += [(("classifier", "Dense_1"), tm.classifier.hidden),
               (("classifier", "Dense_0"), tm.classifier.out)]
-    pairs.append((("fusion_net", "MLP_0", "Dense_0"), tm.fusion_net.encoder.layers[0]))
-    pairs += [(("fusion_net", "MLP_1", f"Dense_{i}"), layer)
+    pairs += [(("fusion_net", "decoder_mlp", f"Dense_{i}"), layer)
               for i, layer in enumerate(tm.fusion_net.decoder.layers)]
-    pairs.append((("fusion_net", "Dense_0"), tm.fusion_net.out))
+    pairs.append((("fusion_net", "output"), tm.fusion_net.out))
     return pairs
 
 
 def _lstm_cells(tm: TorchFusionModel) -> list[tuple[tuple[str, ...], nn.LSTMCell]]:
-    return [(("measurement_net", "OptimizedLSTMCell_0"), tm.measurement_net.cell),
-            (("fusion_net", "OptimizedLSTMCell_0"), tm.fusion_net.cell)]
+    return [(("measurement_net", "cell"), tm.measurement_net.cell),
+            (("fusion_net", "cell"), tm.fusion_net.cell)]
 
 
-_GATES = "ifgo"  # flax's OptimizedLSTMCell and torch.nn.LSTMCell stack gates in this order
+def _encoder_blocks(tm: TorchFusionModel) -> tuple[int, int]:
+    """FusionNet's encoder reads [R_n, window, tilde r_n]; jaxfuse holds its kernel as the
+    window block and the step block ([R_n, tilde r_n]): (width of R_n, of the window)."""
+    return tm.measurement_net.cell.hidden_size, tm.motion_window * tm.motion_feature_dim
 
 
 def _lookup(tree, path):
@@ -407,10 +412,16 @@ def load_params(tm: TorchFusionModel, params) -> None:
             _copy(linear.bias, p["bias"])
         for path, cell in _lstm_cells(tm):
             p = _lookup(tree, path)
-            _copy(cell.weight_ih, np.concatenate([p[f"i{g}"]["kernel"] for g in _GATES], 1).T)
-            _copy(cell.weight_hh, np.concatenate([p[f"h{g}"]["kernel"] for g in _GATES], 1).T)
-            _copy(cell.bias_hh, np.concatenate([p[f"h{g}"]["bias"] for g in _GATES]))
+            _copy(cell.weight_ih, np.asarray(p["input_kernel"]).T)
+            _copy(cell.weight_hh, np.asarray(p["hidden_kernel"]).T)
+            _copy(cell.bias_hh, p["bias"])
             cell.bias_ih.zero_()
+        fusion = tree["fusion_net"]
+        dm, _ = _encoder_blocks(tm)
+        step = np.asarray(fusion["step_block"]["kernel"])
+        kernel = np.concatenate([step[:dm], fusion["window_block"]["kernel"], step[dm:]])
+        _copy(tm.fusion_net.encoder.layers[0].weight, kernel.T)
+        _copy(tm.fusion_net.encoder.layers[0].bias, fusion["step_block"]["bias"])
 
 
 def jaxfuse_tree(tm: TorchFusionModel, of: Callable[[torch.Tensor], torch.Tensor | None]):
@@ -430,12 +441,16 @@ def jaxfuse_tree(tm: TorchFusionModel, of: Callable[[torch.Tensor], torch.Tensor
     for path, linear in _dense_layers(tm):
         put(path, {"kernel": get(linear.weight).T, "bias": get(linear.bias)})
     for path, cell in _lstm_cells(tm):
-        ih = np.split(get(cell.weight_ih).T, 4, axis=1)
-        hh = np.split(get(cell.weight_hh).T, 4, axis=1)
-        bias = np.split(get(cell.bias_hh), 4)
-        for g, gate in enumerate(_GATES):
-            put((*path, f"i{gate}"), {"kernel": ih[g]})
-            put((*path, f"h{gate}"), {"kernel": hh[g], "bias": bias[g]})
+        put(path, {"input_kernel": get(cell.weight_ih).T, "hidden_kernel": get(cell.weight_hh).T,
+                   "bias": get(cell.bias_hh)})
+    encoder = tm.fusion_net.encoder.layers[0]
+    kernel = get(encoder.weight).T
+    dm, window = _encoder_blocks(tm)
+    put(("fusion_net", "window_block"), {"kernel": kernel[dm : dm + window]})
+    put(("fusion_net", "step_block"), {
+        "kernel": np.concatenate([kernel[:dm], kernel[dm + window :]]),
+        "bias": get(encoder.bias),
+    })
     return {"params": tree}
 
 
@@ -739,34 +754,21 @@ def perturbed_params(model: nets.FusionModel, seed: int = 0, scale: float = 0.05
     params = jf.init_params(model, jax.random.key(seed))
     keys = jax.random.split(jax.random.key(seed + 1), 2)
     inner = dict(params["params"])
-    for key, name in zip(keys, ("motion_net", "fusion_net"), strict=True):
+    for key, (name, layer) in zip(keys, (("motion_net", "Dense_0"), ("fusion_net", "output")),
+                                  strict=True):
         net = dict(inner[name])
-        dense = dict(net["Dense_0"])
+        dense = dict(net[layer])
         dense["kernel"] = dense["kernel"] + scale * jax.random.normal(key, dense["kernel"].shape)
-        net["Dense_0"] = dense
+        net[layer] = dense
         inner[name] = net
     return {"params": inner}
 
 
 def check_cycles(num_cycles: int = 20, r: int = 20, seed: int = 0) -> schema.Cycles:
-    """``latency.synthetic_cycles`` made plausible and given absent data.
-
-    Its chassis channels are all about 10, which is fine for timing but beyond the
-    physical limits jaxfuse's input validation refuses (10 rad of steering, 10 rad/s of
-    yaw rate), so steering, the stationary flag, the accelerations and the yaw rate are
-    replaced by plausible values. Then: epochs with no message (z NaN), NaN headings, std
-    and satellite counts, no DOP, and unknown solution types.
-    """
+    """``latency.synthetic_cycles`` given absent data: epochs with no message (z NaN), NaN
+    headings, std and satellite counts, no DOP, and unknown solution types."""
     cycles = latency.synthetic_cycles(num_cycles, r, seed=seed)
-    rng = np.random.default_rng(seed + 1)
-    chassis = cycles.frames.chassis.copy()
-    shape = chassis.shape[:-1]
-    chassis[..., schema.CHASSIS_STEERING] = rng.normal(0.0, 0.5, shape)
-    chassis[..., schema.CHASSIS_STATIONARY] = 0.0
-    chassis[..., schema.CHASSIS_ACCEL_FORWARD] = rng.normal(0.0, 1.0, shape)
-    chassis[..., schema.CHASSIS_ACCEL_LATERAL] = rng.normal(0.0, 1.0, shape)
-    chassis[..., schema.CHASSIS_YAW_RATE] = cycles.frames.imu[..., schema.IMU_GZ]
-    frames = cycles.frames._replace(chassis=chassis)
+    frames = cycles.frames
 
     g = cycles.gnss
     n = np.arange(num_cycles)

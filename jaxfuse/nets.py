@@ -32,6 +32,33 @@ from jaxfuse import schema
 LstmCarry = tuple[chex.Array, chex.Array]  # (c, h), each [..., hidden]
 
 
+class ByteDropout(nn.Module):
+    """Inverted dropout drawing one random byte per activation, four from each 32-bit
+    word of the key's generator.
+
+    Dropout's random numbers dominated a training step (``jax.random.bernoulli`` draws a
+    32-bit word per activation: 1.9 s of a 0.9 s-without-dropout step at paper sizes,
+    batch 256, on 2 CPU cores); a byte each makes them four times fewer. The rate is
+    rounded to a multiple of 1/256 (0.1 -> 26/256 = 0.1016).
+
+    Attributes:
+      rate: the probability of dropping an activation.
+    """
+
+    rate: float
+
+    @nn.compact
+    def __call__(self, x: chex.Array, deterministic: bool) -> chex.Array:
+        threshold = round(self.rate * 256)
+        if deterministic or threshold == 0:
+            return x
+        size = x.size
+        words = jax.random.bits(self.make_rng("dropout"), (-(-size // 4),), jnp.uint32)
+        random_bytes = (words[:, None] >> jnp.array([0, 8, 16, 24], jnp.uint32)) & 0xFF
+        keep = random_bytes.reshape(-1)[:size].reshape(x.shape) >= threshold
+        return jnp.where(keep, x / (1.0 - threshold / 256), 0.0)
+
+
 class MLP(nn.Module):
     """Dense -> ReLU -> Dropout per hidden layer; optionally returns one hidden activation.
 
@@ -52,8 +79,49 @@ class MLP(nn.Module):
             x = nn.relu(nn.Dense(width)(x))
             if i == self.tap:
                 tapped = x
-            x = nn.Dropout(self.dropout)(x, deterministic=deterministic)
+            x = ByteDropout(self.dropout)(x, deterministic)
         return x, tapped
+
+
+class FusedLSTMCell(nn.Module):
+    """An LSTM cell (flax's ``OptimizedLSTMCell``: gates i, f, g, o; c' = f c + i g,
+    h' = o tanh c') whose four gate kernels are stored stacked, ``[in, 4 H]`` and
+    ``[H, 4 H]``, with one bias ``[4 H]``.
+
+    ``OptimizedLSTMCell`` keeps one kernel per gate and concatenates them on every call;
+    inside a scan XLA hoists that out of the loop, but a streaming step pays it each
+    cycle (measured: 250 of the 540 us of a paper-sized step went to those copies). The
+    initialisation is the same: lecun normal input kernels and orthogonal recurrent
+    kernels, drawn per gate, and zero bias.
+
+    Attributes:
+      features: H, the hidden size.
+    """
+
+    features: int
+
+    @nn.compact
+    def __call__(self, carry: LstmCarry, x: chex.Array) -> tuple[LstmCarry, chex.Array]:
+        c, h = carry
+
+        def per_gate(init):
+            def stacked(key, shape, dtype=jnp.float32):
+                gate_shape = (shape[0], self.features)
+                keys = jax.random.split(key, 4)
+                return jnp.concatenate([init(k, gate_shape, dtype) for k in keys], axis=-1)
+
+            return stacked
+
+        width = 4 * self.features
+        input_kernel = self.param("input_kernel", per_gate(nn.initializers.lecun_normal()),
+                                  (x.shape[-1], width))
+        hidden_kernel = self.param("hidden_kernel", per_gate(nn.initializers.orthogonal()),
+                                   (self.features, width))
+        bias = self.param("bias", nn.initializers.zeros_init(), (width,))
+        i, f, g, o = jnp.split(x @ input_kernel + h @ hidden_kernel + bias, 4, axis=-1)
+        new_c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+        new_h = jax.nn.sigmoid(o) * jnp.tanh(new_c)
+        return (new_c, new_h), new_h
 
 
 class MotionNet(nn.Module):
@@ -94,7 +162,7 @@ class MeasurementNet(nn.Module):
 
     def setup(self):
         self.encoder = MLP(self.hidden, self.dropout)
-        self.cell = nn.OptimizedLSTMCell(self.lstm)
+        self.cell = FusedLSTMCell(self.lstm)
 
     def encode(self, x: chex.Array, deterministic: bool) -> chex.Array:
         return self.encoder(x, deterministic)[0]
@@ -144,8 +212,8 @@ class FusionNet(nn.Module):
             self.encoder, use_bias=False, kernel_init=block_init(self.window_size)
         )
         self.step_block = nn.Dense(self.encoder, kernel_init=block_init(self.step_inputs))
-        self.encoder_dropout = nn.Dropout(self.dropout)
-        self.cell = nn.OptimizedLSTMCell(self.lstm)
+        self.encoder_dropout = ByteDropout(self.dropout)
+        self.cell = FusedLSTMCell(self.lstm)
         self.decoder_mlp = MLP(self.decoder, self.dropout)
         self.output = nn.Dense(
             schema.STATE_DIM,
@@ -161,7 +229,7 @@ class FusionNet(nn.Module):
              deterministic: bool) -> tuple[LstmCarry, chex.Array]:
         """x: ``[..., Dm + 4]`` = [R_n, tilde r_n]; returns (carry, o ``[..., 4]``)."""
         hidden = nn.relu(self.step_block(x) + projected_window)
-        hidden = self.encoder_dropout(hidden, deterministic=deterministic)
+        hidden = self.encoder_dropout(hidden, deterministic)
         carry, h = self.cell(carry, hidden)
         h, _ = self.decoder_mlp(h, deterministic)
         return carry, self.output(h)
