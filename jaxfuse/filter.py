@@ -233,32 +233,21 @@ def _update(
     return next_carry, FilterOutputs(predicted, x_upd, logits, gain)
 
 
-def run(
+# Cycles whose input features are computed together: big enough for efficient batched
+# matmuls (500 frames at R = 20), small enough that a long drive or many vmapped vehicles
+# never hold every frame's activations at once.
+BLOCK_CYCLES = 25
+
+
+def _run_block(
     model: FusionModel,
     params: chex.ArrayTree,
     carry: FilterCarry,
     cycles: schema.Cycles,
-    dropout_rng: chex.PRNGKey | None = None,
+    dropout_rng: chex.PRNGKey | None,
 ) -> tuple[FilterCarry, FilterOutputs]:
-    """The filter over N cycles of one vehicle: the non-recurrent networks over all
-    cycles at once (:func:`input_features`), then one ``lax.scan`` of the recurrence.
-
-    Args:
-      model: the networks (static under jit).
-      params: their parameters.
-      carry: the starting :class:`FilterCarry` (see :func:`init_carry`).
-      cycles: :class:`jaxfuse.schema.Cycles` with frames ``[N, R, ...]`` and epochs ``[N]``.
-      dropout_rng: a key for training (dropout on), or None for evaluation.
-
-    Returns:
-      (the final carry, :class:`FilterOutputs` with a leading ``[N]`` axis).
-    """
-    num_cycles, _ = schema.check_cycles(cycles)
-    if cycles.frames.dt.ndim != 2 or carry.state.shape != (schema.STATE_DIM,):
-        raise ValueError(
-            f"run is for one vehicle (vmap it over vehicles): expected frames.dt [N, R] and "
-            f"carry.state [4], got {list(cycles.frames.dt.shape)} and {list(carry.state.shape)}"
-        )
+    """The input features of these cycles at once, then the scan of the recurrence."""
+    num_cycles = cycles.frames.dt.shape[0]
     features = input_features(model, params, carry, cycles, dropout_rng)
     keys = None
     if dropout_rng is not None:
@@ -273,6 +262,61 @@ def run(
         carry, outputs = body(carry, jax.tree.map(lambda a: a[0], xs))
         return carry, jax.tree.map(lambda a: a[None], outputs)
     return jax.lax.scan(body, carry, xs)
+
+
+def run(
+    model: FusionModel,
+    params: chex.ArrayTree,
+    carry: FilterCarry,
+    cycles: schema.Cycles,
+    dropout_rng: chex.PRNGKey | None = None,
+    block_cycles: int = BLOCK_CYCLES,
+) -> tuple[FilterCarry, FilterOutputs]:
+    """The filter over N cycles of one vehicle, as ``lax.scan``.
+
+    The non-recurrent networks (:func:`input_features`) run over ``block_cycles`` cycles
+    at a time as batched matmuls, and the recurrence scans the cycles of the block; an
+    outer scan goes over the blocks (and a last, shorter block takes the remainder).
+
+    Args:
+      model: the networks (static under jit).
+      params: their parameters.
+      carry: the starting :class:`FilterCarry` (see :func:`init_carry`).
+      cycles: :class:`jaxfuse.schema.Cycles` with frames ``[N, R, ...]`` and epochs ``[N]``.
+      dropout_rng: a key for training (dropout on), or None for evaluation.
+      block_cycles: cycles per block (static).
+
+    Returns:
+      (the final carry, :class:`FilterOutputs` with a leading ``[N]`` axis).
+    """
+    num_cycles, _ = schema.check_cycles(cycles)
+    if cycles.frames.dt.ndim != 2 or carry.state.shape != (schema.STATE_DIM,):
+        raise ValueError(
+            f"run is for one vehicle (vmap it over vehicles): expected frames.dt [N, R] and "
+            f"carry.state [4], got {list(cycles.frames.dt.shape)} and {list(carry.state.shape)}"
+        )
+    if num_cycles <= block_cycles:
+        return _run_block(model, params, carry, cycles, dropout_rng)
+    num_blocks, remainder = divmod(num_cycles, block_cycles)
+    split = num_blocks * block_cycles
+    blocks = jax.tree.map(
+        lambda a: a[:split].reshape(num_blocks, block_cycles, *a.shape[1:]), cycles
+    )
+    keys = None
+    if dropout_rng is not None:
+        keys = jax.random.split(jax.random.fold_in(dropout_rng, 3), num_blocks + 1)
+
+    def block(carry, xs):
+        cycles_of_block, key = xs
+        return _run_block(model, params, carry, cycles_of_block, key)
+
+    carry, outputs = jax.lax.scan(block, carry, (blocks, None if keys is None else keys[:-1]))
+    outputs = jax.tree.map(lambda a: a.reshape(split, *a.shape[2:]), outputs)
+    if remainder:
+        rest = jax.tree.map(lambda a: a[split:], cycles)
+        carry, last = _run_block(model, params, carry, rest, None if keys is None else keys[-1])
+        outputs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outputs, last)
+    return carry, outputs
 
 
 def cycle(
