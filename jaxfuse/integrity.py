@@ -34,6 +34,14 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], object]) 
         raise
 
 
+def tree_structure(tree) -> str:
+    """SHA-256 of a pytree's paths, shapes and dtypes (not its values): which model and
+    optimiser a checkpoint belongs to. Works on arrays and ``jax.ShapeDtypeStruct``."""
+    leaves = jax.tree.leaves_with_path(tree)
+    text = repr([(jax.tree_util.keystr(p), tuple(x.shape), str(x.dtype)) for p, x in leaves])
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def tree_digest(tree) -> str:
     """SHA-256 over every array leaf of a pytree: its dtype, shape and bytes, in order."""
     sha = hashlib.sha256()

@@ -257,7 +257,9 @@ def _checkpoint_managers(workdir: Path, config):
 def _save(manager, step: int, state: TrainState, meta: dict, metrics=None):
     # Digests of what was saved: a checkpoint damaged on disk later is detected on restore.
     meta = {**meta, "state_sha256": integrity.tree_digest(state),
-            "params_sha256": integrity.tree_digest(state.params)}
+            "params_sha256": integrity.tree_digest(state.params),
+            "state_structure": integrity.tree_structure(state),
+            "params_structure": integrity.tree_structure(state.params)}
     manager.save(
         step,
         args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
@@ -265,30 +267,48 @@ def _save(manager, step: int, state: TrainState, meta: dict, metrics=None):
     )
 
 
-def _restore_verified(manager, item_args, digest_key: str, extract):
+def _restore_verified(manager, item_args, template, key: str, extract):
     """The newest checkpoint of ``manager`` that restores and whose digest matches.
 
     A damaged one (unreadable, or its contents differ from the digest saved with it) is
     moved out of the way into ``<dir>-damaged/`` with a message, and the previous one is
-    tried, so training resumes from the last good state and can save that step again.
+    tried, so training resumes from the last good state and can save that step again. A
+    checkpoint of another model (its saved tree structure differs from ``template``'s) is
+    not damaged: it is refused, and nothing is moved.
 
     Args:
       manager: an Orbax CheckpointManager.
       item_args: the ``state`` restore args.
-      digest_key: which digest of the meta to check (``state_sha256``, ``params_sha256``).
-      extract: restored state -> the tree the digest covers.
+      template: the tree to restore into (arrays or ``jax.ShapeDtypeStruct``).
+      key: ``"state"`` or ``"params"``: which digest and structure of the meta to check.
+      extract: restored state -> the tree they cover.
 
     Returns:
       (step, restored state), or None if no checkpoint is good.
+
+    Raises:
+      ValueError: the newest readable checkpoint belongs to a different model.
     """
     directory = Path(manager.directory)
+    expected = integrity.tree_structure(extract(template))
     for step in sorted(manager.all_steps(), reverse=True):
+        try:
+            saved = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+            structure = saved.meta.get(f"{key}_structure")
+        except Exception:  # unreadable meta: damaged, handled below with the state
+            structure = None
+        if structure is not None and structure != expected:
+            raise ValueError(
+                f"{directory / str(step)}: saved by a different model or optimiser (its "
+                f"parameter tree differs from this config's); restore it with the config it "
+                f"was trained with, or train in another --workdir"
+            )
         try:
             restored = manager.restore(
                 step, args=ocp.args.Composite(state=item_args, meta=ocp.args.JsonRestore())
             )
-            saved = restored.meta.get(digest_key)
-            if saved is not None and integrity.tree_digest(extract(restored.state)) != saved:
+            digest = restored.meta.get(f"{key}_sha256")
+            if digest is not None and integrity.tree_digest(extract(restored.state)) != digest:
                 raise ValueError("its contents differ from the digest saved with it")
             return step, restored.state
         except Exception as error:  # any failure to read means the same: unusable
@@ -319,7 +339,8 @@ def restore_params(checkpoint_dir: str | Path, config) -> tuple[nets.FusionModel
         partial_restore=True,
     )
     with ocp.CheckpointManager(Path(checkpoint_dir).absolute()) as manager:
-        found = _restore_verified(manager, item, "params_sha256", lambda s: s["params"])
+        found = _restore_verified(manager, item, {"params": abstract}, "params",
+                                  lambda s: s["params"])
     if found is None:
         raise FileNotFoundError(f"checkpoint_dir: no usable checkpoint in {checkpoint_dir}")
     return model, found[1]["params"]
@@ -380,7 +401,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     params = jf.init_params(model, jax.random.key(config.seed))
     state = TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params))
     latest, best = _checkpoint_managers(workdir, config)
-    found = _restore_verified(latest, ocp.args.StandardRestore(state), "state_sha256",
+    found = _restore_verified(latest, ocp.args.StandardRestore(state), state, "state",
                               lambda s: s)
     if found is not None:
         state = found[1]

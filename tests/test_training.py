@@ -213,3 +213,17 @@ def test_same_seed_gives_bit_identical_loss_curves_and_outputs(data, uninterrupt
         for state in (again, uninterrupted[1])
     ]
     assert _params_equal(*outputs)
+
+
+def test_checkpoint_of_another_model_is_refused_not_set_aside(uninterrupted, data, tmp_path):
+    import shutil
+
+    workdir, _ = uninterrupted
+    shutil.copytree(workdir / "checkpoints", tmp_path / "checkpoints")
+    config = tiny.get_config()
+    config.model.fusion_lstm = 12  # a different network
+    with pytest.raises(ValueError, match=r"saved by a different model or optimiser"):
+        training.train(config, tmp_path, data=data)
+    with pytest.raises(ValueError, match=r"saved by a different model or optimiser"):
+        training.restore_params(tmp_path / "checkpoints", config)
+    assert not (tmp_path / "checkpoints-damaged").exists()
