@@ -234,9 +234,10 @@ def _update(
 
 
 # Cycles whose input features are computed together: big enough for efficient batched
-# matmuls (500 frames at R = 20), small enough that a long drive or many vmapped vehicles
-# never hold every frame's activations at once.
-BLOCK_CYCLES = 25
+# matmuls (1,000 frames at R = 20; measured at batch 1, paper sizes: 57.7, 53.5, 45.1 and
+# 43.0 us per cycle for blocks of 20, 25, 50 and 100), small enough that a long drive or
+# many vmapped vehicles never hold every frame's activations at once.
+BLOCK_CYCLES = 50
 
 
 def _run_block(
