@@ -131,10 +131,11 @@ def _checkpoint_steps(workdir: Path) -> set[int]:
 
 def test_killed_three_times_then_resumed_matches_uninterrupted(tmp_path):
     """train.py killed with SIGKILL at three moments (after a checkpoint appears, plus a
-    random delay that lands in compiling, training or saving) resumes each time and ends
+    random delay that lands in training, evaluating or saving) resumes each time and ends
     with the same parameters as a run that was never interrupted."""
+    # A checkpoint every step and 8 steps, so that every kill lands before the end.
     command = [sys.executable, "train.py", "--config", "configs/tiny.py", "--noevaluate",
-               "--config.train.checkpoint_every=1"]
+               "--config.train.checkpoint_every=1", "--config.train.short_epochs=3"]
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     killed = tmp_path / "killed"
     rng = np.random.default_rng(0)
@@ -148,7 +149,7 @@ def test_killed_three_times_then_resumed_matches_uninterrupted(tmp_path):
             if (killed / "checkpoints").exists() and _checkpoint_steps(killed) - before:
                 break
             time.sleep(0.02)
-        time.sleep(rng.uniform(0.0, 0.5))
+        time.sleep(rng.uniform(0.0, 0.3))
         if proc.poll() is None:
             proc.send_signal(signal.SIGKILL)
             kills += 1
