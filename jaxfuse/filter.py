@@ -13,7 +13,12 @@ One cycle (Fig. 3 of the paper):
    (``model.gnss_delay_steps`` before the epoch) and its innovation corrects X_pred;
    with no delay this is the paper's r = z - H X_pred.
 
-The outer recurrence is one ``lax.scan`` over cycles. R is static per compiled function
+What reads only the inputs (MotionNet, MeasurementNet's dense layers, the window's block
+of FusionNet's encoder) depends on no carried state, so :func:`input_features` computes it
+for a block of cycles at once, as batched matmuls, before the scan over those cycles;
+only the LSTMs, the motion steps and the update are inside the recurrence.
+
+The outer recurrence is a ``lax.scan`` over cycles. R is static per compiled function
 (from shapes), so a model trained at 5 Hz (R = 20) runs unchanged at 2.5 Hz (R = 40) and
 1 Hz (R = 100).
 
