@@ -569,29 +569,28 @@ def run(tm: TorchFusionModel, carry: jf.FilterCarry, cycles: schema.Cycles):
                                                                              strict=True)))
 
 
+def _evaluating(tm: TorchFusionModel, fn):
+    """``fn(tm, carry, inputs)`` as ``(carry, inputs) -> ...`` in evaluation mode, no
+    autograd."""
+
+    @torch.no_grad()
+    def call(carry: jf.FilterCarry, inputs):
+        if tm.training:
+            tm.eval()
+        return fn(tm, carry, inputs)
+
+    return call
+
+
 def make_step(tm: TorchFusionModel):
     """``step(carry, cycle_inputs) -> (carry, outputs)`` for online use: one cycle, batch 1
     (inputs without a batch axis), evaluation mode, no autograd."""
-
-    @torch.no_grad()
-    def step(carry: jf.FilterCarry, inputs: jf.CycleInputs):
-        if tm.training:
-            tm.eval()
-        return cycle(tm, carry, inputs)
-
-    return step
+    return _evaluating(tm, cycle)
 
 
 def make_run(tm: TorchFusionModel):
     """``run(carry, cycles) -> (carry, outputs)`` in evaluation mode, no autograd."""
-
-    @torch.no_grad()
-    def run_eval(carry: jf.FilterCarry, cycles: schema.Cycles):
-        if tm.training:
-            tm.eval()
-        return run(tm, carry, cycles)
-
-    return run_eval
+    return _evaluating(tm, run)
 
 
 # --- jaxfuse.losses and jaxfuse.training --------------------------------------------------

@@ -161,14 +161,11 @@ def input_features(
     """Run the non-recurrent networks over every frame and epoch of ``cycles`` at once.
 
     MotionNet reads each frame (``jax.vmap`` over the prediction windows, the R frames of
-    a window as one batch), MeasurementNet's dense layers each epoch's frame and quality, and the
-    window block of FusionNet's encoder each cycle's window: none depends on the state,
+    a window as one batch), MeasurementNet's dense layers each epoch's frame and quality,
+    and the window block of FusionNet's encoder each cycle's window: none depends on the state,
     so nothing of this runs inside the scan.
     """
     deterministic = dropout_rng is None
-    rngs = (lambda i: None) if deterministic else (
-        lambda i: {"dropout": jax.random.fold_in(dropout_rng, i)}
-    )
     frames = cycles.frames
     # One prediction window per vmapped call; its R frames go through as one batch.
     motion = jax.vmap(
@@ -181,8 +178,11 @@ def input_features(
     delta_u, q = motion(frames.imu, frames.chassis, keys)
     windows = motion_windows(model, carry.motion_window, q)
     projected = model.apply(params, windows, method="project_window")
-    encoding = model.apply(params, frames.imu[:, -1], frames.chassis[:, -1], cycles.gnss,
-                           deterministic, method="encode_measurement", rngs=rngs(1))
+    encoding = model.apply(
+        params, frames.imu[:, -1], frames.chassis[:, -1], cycles.gnss, deterministic,
+        method="encode_measurement",
+        rngs=None if deterministic else {"dropout": jax.random.fold_in(dropout_rng, 1)},
+    )
     return InputFeatures(delta_u, windows, projected, encoding)
 
 
@@ -351,10 +351,8 @@ def cycle(
 
 # Module-level jits with the model static: every make_step / make_run / run_chunked of
 # the same model shares one compiled function per input shape.
-_cycle_jit = jax.jit(lambda model, params, carry, inputs: cycle(model, params, carry, inputs),
-                     static_argnums=0)
-_run_jit = jax.jit(lambda model, params, carry, cycles: run(model, params, carry, cycles),
-                   static_argnums=0)
+_cycle_jit = jax.jit(cycle, static_argnums=0)
+_run_jit = jax.jit(run, static_argnums=0)
 
 
 def make_step(model: FusionModel, validate: bool = True):

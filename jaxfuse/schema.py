@@ -427,9 +427,10 @@ def _is_traced(tree) -> bool:
     return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
 
 
-def _refuse(field: str, mask: np.ndarray, values: np.ndarray, expected: str,
-            hint: str = "") -> None:
-    """Raise naming the first element of ``values`` where ``mask`` holds."""
+def refuse_first(field: str, mask: np.ndarray, values: np.ndarray, expected: str,
+                 hint: str = "") -> None:
+    """Raise a ValueError naming ``field``, the first index where ``mask`` holds, what was
+    ``expected`` and the value there (then ``hint``); nothing where ``mask`` is all False."""
     if np.any(mask):
         index = tuple(int(i) for i in np.argwhere(mask)[0])
         value = values[index].item()
@@ -444,13 +445,13 @@ def _refuse_channels(field: str, values: np.ndarray, names, limits, allow_nan: b
         label = f"{field}[..., {channel}] ({name})"
         bad = np.isinf(column) if allow_nan else ~np.isfinite(column)
         if allow_nan:
-            _refuse(label, bad, column, "finite values or NaN (missing)")
+            refuse_first(label, bad, column, "finite values or NaN (missing)")
         else:
-            _refuse(label, bad, column, "finite values",
+            refuse_first(label, bad, column, "finite values",
                     " (the readers interpolate missing samples; see jaxfuse.io)")
         if limit is not None:
             bound, unit, hint = limit
-            _refuse(label, np.abs(column) > bound, column, f"|value| <= {bound:.4g} {unit}",
+            refuse_first(label, np.abs(column) > bound, column, f"|value| <= {bound:.4g} {unit}",
                     f" (are the units {hint}?)")
 
 
@@ -492,7 +493,7 @@ def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrame
         and np.all((solution_type >= min(SolutionType)) & (solution_type <= max(SolutionType)))
     )
     if not good:
-        _refuse("frames.dt", ~(np.isfinite(dt) & (dt > 0) & (dt <= MAX_DT)), dt,
+        refuse_first("frames.dt", ~(np.isfinite(dt) & (dt > 0) & (dt <= MAX_DT)), dt,
                 f"finite step lengths in (0, {MAX_DT}] s")
         _refuse_channels("frames.imu", imu, IMU_CHANNELS, _IMU_LIMITS, allow_nan=False)
         _refuse_channels("frames.chassis", chassis, CHASSIS_CHANNELS, _CHASSIS_LIMITS,
@@ -500,9 +501,9 @@ def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrame
         _refuse_channels("gnss.z", z, STATE_NAMES, _Z_LIMITS, allow_nan=True)
         for field, values in zip(("gnss.std", "gnss.num_satellites", "gnss.dop"), quality,
                                  strict=True):
-            _refuse(field, np.isinf(values), values, "finite values or NaN (not reported)")
-            _refuse(field, values < 0, values, ">= 0 or NaN (not reported)")
-        _refuse("gnss.solution_type", ~np.isin(solution_type, [int(s) for s in SolutionType]),
+            refuse_first(field, np.isinf(values), values, "finite values or NaN (not reported)")
+            refuse_first(field, values < 0, values, ">= 0 or NaN (not reported)")
+        refuse_first("gnss.solution_type", ~np.isin(solution_type, [int(s) for s in SolutionType]),
                 solution_type, f"one of {[int(s) for s in SolutionType]}")
 
     lost = available & ~np.isfinite(z[..., :2]).all(-1)

@@ -232,10 +232,8 @@ def validate_training_data(data: TrainingData) -> TrainingData:
     for name, drive in [*named, ("data.validation", data.validation)]:
         for field, values in (("truth", drive.truth), ("initial_state", drive.initial_state)):
             values = np.asarray(values)
-            if not np.isfinite(values).all():
-                index = np.argwhere(~np.isfinite(values))[0].tolist()
-                raise ValueError(f"{name}.{field}: expected finite values, got "
-                                 f"{values[tuple(index)]} at index {index}")
+            schema.refuse_first(f"{name}.{field}", ~np.isfinite(values), values,
+                                "finite values")
         checked.append(schema.validate_drive(drive))
     return TrainingData(tuple(checked[:2]), checked[2])
 
@@ -289,38 +287,40 @@ def _restore_verified(manager, item_args, template, key: str, extract):
     Raises:
       ValueError: the newest readable checkpoint belongs to a different model.
     """
-    directory = Path(manager.directory)
     expected = integrity.tree_structure(extract(template))
     for step in sorted(manager.all_steps(), reverse=True):
         try:
-            saved = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
-            structure = saved.meta.get(f"{key}_structure")
-        except Exception:  # unreadable meta: damaged, handled below with the state
-            structure = None
-        if structure is not None and structure != expected:
+            meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+        except Exception as error:  # any failure to read means the same: unusable
+            _set_aside(manager, step, error)
+            continue
+        if meta.get(f"{key}_structure", expected) != expected:
             raise ValueError(
-                f"{directory / str(step)}: saved by a different model or optimiser (its "
-                f"parameter tree differs from this config's); restore it with the config it "
-                f"was trained with, or train in another --workdir"
+                f"{Path(manager.directory) / str(step)}: saved by a different model or "
+                f"optimiser (its parameter tree differs from this config's); restore it with "
+                f"the config it was trained with, or train in another --workdir"
             )
         try:
-            restored = manager.restore(
-                step, args=ocp.args.Composite(state=item_args, meta=ocp.args.JsonRestore())
-            )
-            digest = restored.meta.get(f"{key}_sha256")
-            if digest is not None and integrity.tree_digest(extract(restored.state)) != digest:
+            state = manager.restore(step, args=ocp.args.Composite(state=item_args)).state
+            digest = meta.get(f"{key}_sha256")
+            if digest is not None and integrity.tree_digest(extract(state)) != digest:
                 raise ValueError("its contents differ from the digest saved with it")
-            return step, restored.state
-        except Exception as error:  # any failure to read means the same: unusable
-            aside = directory.with_name(directory.name + "-damaged") / str(step)
-            aside.parent.mkdir(exist_ok=True)
-            shutil.rmtree(aside, ignore_errors=True)
-            shutil.move(directory / str(step), aside)
-            manager.reload()
-            print(f"{directory / str(step)}: damaged checkpoint ({type(error).__name__}: "
-                  f"{str(error).splitlines()[0][:200]}); moved to {aside}, trying the previous "
-                  f"one")
+            return step, state
+        except Exception as error:
+            _set_aside(manager, step, error)
     return None
+
+
+def _set_aside(manager, step: int, error: Exception) -> None:
+    """Move a damaged checkpoint to ``<dir>-damaged/<step>``, saying why."""
+    directory = Path(manager.directory)
+    aside = directory.with_name(directory.name + "-damaged") / str(step)
+    aside.parent.mkdir(exist_ok=True)
+    shutil.rmtree(aside, ignore_errors=True)
+    shutil.move(directory / str(step), aside)
+    manager.reload()
+    print(f"{directory / str(step)}: damaged checkpoint ({type(error).__name__}: "
+          f"{str(error).splitlines()[0][:200]}); moved to {aside}, trying the previous one")
 
 
 def restore_params(checkpoint_dir: str | Path, config) -> tuple[nets.FusionModel, chex.ArrayTree]:
