@@ -19,9 +19,20 @@ resamples onto this grid. ``initial_state`` is the truth one step before step 0,
 state the filter starts from.
 
 A receiver's fix may describe the vehicle some time before its epoch's step (its
-latency). Filters take that delay in prediction steps as a static setting and compare the
-fix with their prediction at that earlier step (:func:`state_at_fix`); a reader that
-already moved fixes to their measurement times (comma2k19) gives a delay of 0.
+latency). The latency is data, per epoch (``GnssEpochs.latency``, seconds): receivers
+differ (0 to 200 ms is common), so no model or filter holds one fixed value. Filters
+compare the fix with their prediction at that earlier time (:func:`state_at_fix`,
+interpolated between prediction steps) and correct the current prediction with the
+innovation; a reader that already moved fixes to their measurement times (comma2k19)
+gives a latency of 0. Latencies beyond one cycle are clipped to the cycle's start.
+
+No geometry
+-----------
+Receivers keep emitting fixes they cannot measure: in tunnels they repeat the last fix
+or extrapolate it, flagged only by a DOP of 99.99 or by fewer than four satellites, while
+the solution type and std may still say "RTK fixed, 1 cm". :func:`has_geometry` is the
+one rule every filter applies: a fix whose own flags say there is no geometry is not a
+measurement (an unreported DOP or satellite count does not count against it).
 
 Absent data
 -----------
@@ -101,6 +112,7 @@ MAX_RATE = 10.0  # rad/s
 MAX_ACCEL = 100.0  # m/s^2
 STATIONARY_SPEED = 0.1  # m/s, below which a car with no stationary flag counts as standing
 MAX_DT = 1.0  # s between prediction steps; a longer gap is a break in the log
+MAX_LATENCY = 1.0  # s; an older fix is a clock error (ms or a wrong time base), not a lag
 
 
 class SolutionType(enum.IntEnum):
@@ -158,6 +170,9 @@ class GnssEpochs(NamedTuple):
         reported).
       solution_type: ``[..., N]`` int32, a :class:`SolutionType`.
       available: ``[..., N]`` bool, False for epochs with no message: the filter skips them.
+      latency: ``[..., N]`` float, seconds (>= 0): how old the fix is at its epoch's step,
+        i.e. z describes the vehicle ``latency`` s before it. 0 where a reader already
+        moved the fix to its measurement time.
     """
 
     z: chex.Array
@@ -166,6 +181,7 @@ class GnssEpochs(NamedTuple):
     dop: chex.Array
     solution_type: chex.Array
     available: chex.Array
+    latency: chex.Array
 
 
 class Drive(NamedTuple):
@@ -236,10 +252,11 @@ def check_cycles(cycles: Cycles) -> tuple[int, int]:
     _expect_shape("frames.chassis", frames.chassis, (n, r, CHASSIS_DIM))
     _expect_shape("gnss.z", gnss.z, (n, STATE_DIM))
     _expect_shape("gnss.std", gnss.std, (n, STATE_DIM))
-    for name in ("num_satellites", "dop", "solution_type", "available"):
+    for name in ("num_satellites", "dop", "solution_type", "available", "latency"):
         _expect_shape(f"gnss.{name}", getattr(gnss, name), (n,))
     for name, array in (("frames.imu", frames.imu), ("frames.chassis", frames.chassis),
-                        ("frames.dt", frames.dt), ("gnss.z", gnss.z), ("gnss.std", gnss.std)):
+                        ("frames.dt", frames.dt), ("gnss.z", gnss.z), ("gnss.std", gnss.std),
+                        ("gnss.latency", gnss.latency)):
         if not jnp.issubdtype(jnp.result_type(array), jnp.floating):
             raise ValueError(f"{name}: expected a float array, got {jnp.result_type(array)}")
     if not jnp.issubdtype(jnp.result_type(gnss.solution_type), jnp.integer):
@@ -253,13 +270,51 @@ def check_cycles(cycles: Cycles) -> tuple[int, int]:
     return n, r
 
 
-def state_at_fix(predicted: chex.Array, delay_steps: int) -> chex.Array:
-    """The predicted state when a delayed fix was measured: ``delay_steps`` (static)
-    prediction steps before the epoch's step. predicted: ``[..., R, 4]`` -> ``[..., 4]``."""
-    r = predicted.shape[-2]
-    if not 0 <= delay_steps < r:
-        raise ValueError(f"delay_steps: expected 0 <= delay < R = {r}, got {delay_steps}")
-    return predicted[..., r - 1 - delay_steps, :]
+def state_at_fix(
+    start: chex.Array, predicted: chex.Array, dt: chex.Array, latency: chex.Array
+) -> chex.Array:
+    """The predicted state when a delayed fix was measured, ``latency`` s before the epoch.
+
+    Linear interpolation between the cycle's states (heading along the short arc);
+    latencies beyond the cycle are clipped to its start. Differentiable in the states.
+
+    Args:
+      start: ``[..., 4]`` the state the cycle's predictions started from.
+      predicted: ``[..., R, 4]`` the cycle's predictions; the last is at the epoch.
+      dt: ``[..., R]`` the steps' lengths, s.
+      latency: ``[...]`` the fix's age at the epoch, s (NaN or negative: 0).
+
+    Returns:
+      ``[..., 4]``.
+    """
+    states = jnp.concatenate([start[..., None, :], predicted], axis=-2)  # [..., R + 1, 4]
+    # Age of each state at the epoch: sum of the later steps' dt; decreasing to 0.
+    later = jnp.cumsum(dt[..., ::-1], axis=-1)[..., ::-1]
+    age = jnp.concatenate([later, jnp.zeros_like(later[..., :1])], axis=-1)
+    wanted = jnp.clip(jnp.nan_to_num(latency, nan=0.0), 0.0, age[..., 0])
+    # Index i with age[i] >= wanted >= age[i + 1].
+    upper = jnp.sum(age[..., 1:] >= wanted[..., None], axis=-1)
+    i = jnp.clip(upper, 0, age.shape[-1] - 2)
+    take = lambda a, j: jnp.take_along_axis(a, j[..., None], axis=-1)[..., 0]  # noqa: E731
+    span = take(age, i) - take(age, i + 1)
+    frac = jnp.where(span > 0, (take(age, i) - wanted) / jnp.where(span > 0, span, 1.0), 0.0)
+    older = jnp.take_along_axis(states, i[..., None, None], axis=-2)[..., 0, :]
+    newer = jnp.take_along_axis(states, (i + 1)[..., None, None], axis=-2)[..., 0, :]
+    step = newer - older
+    step = step.at[..., 3].set(jnp.mod(step[..., 3] + jnp.pi, 2.0 * jnp.pi) - jnp.pi)
+    out = older + frac[..., None] * step
+    return out.at[..., 3].set(jnp.mod(out[..., 3] + jnp.pi, 2.0 * jnp.pi) - jnp.pi)
+
+
+NO_GEOMETRY_DOP = 99.0  # receivers flag stale and extrapolated fixes with DOP 99.99
+MIN_FIX_SATELLITES = 4  # no position solution from fewer
+
+
+def has_geometry(gnss: GnssEpochs) -> chex.Array:
+    """False where the fix's own flags say it was not measured: DOP >= 99 or fewer than 4
+    satellites (whatever std and solution type it reports); an unreported (NaN) DOP or
+    satellite count does not count against it. ``[...]`` bool."""
+    return ~(gnss.dop >= NO_GEOMETRY_DOP) & ~(gnss.num_satellites < MIN_FIX_SATELLITES)
 
 
 def trim_epochs(drive: Drive, multiple: int) -> Drive:
@@ -272,9 +327,8 @@ def trim_epochs(drive: Drive, multiple: int) -> Drive:
     g, f, steps = drive.gnss, drive.frames, keep * r
     return Drive(
         frames=SensorFrames(f.imu[..., :steps, :], f.chassis[..., :steps, :], f.dt[..., :steps]),
-        gnss=GnssEpochs(g.z[..., :keep, :], g.std[..., :keep, :],
-                        g.num_satellites[..., :keep], g.dop[..., :keep],
-                        g.solution_type[..., :keep], g.available[..., :keep]),
+        gnss=GnssEpochs(*(a[..., :keep, :] if a.ndim > g.available.ndim else a[..., :keep]
+                          for a in map(np.asarray, g))),
         truth=drive.truth[..., :steps, :],
         initial_state=drive.initial_state,
         environment=drive.environment[..., :keep],
@@ -370,14 +424,8 @@ def decimate_gnss(drive: Drive, factor: int) -> Drive:
         raise ValueError(f"factor: expected a divisor of the {num_epochs} epochs, got {factor}")
     keep = slice(factor - 1, None, factor)
     g = drive.gnss
-    gnss = GnssEpochs(
-        z=g.z[..., keep, :],
-        std=g.std[..., keep, :],
-        num_satellites=g.num_satellites[..., keep],
-        dop=g.dop[..., keep],
-        solution_type=g.solution_type[..., keep],
-        available=g.available[..., keep],
-    )
+    gnss = GnssEpochs(*(a[..., keep, :] if a.ndim > g.available.ndim else a[..., keep]
+                        for a in map(np.asarray, g)))
     return drive._replace(gnss=gnss, environment=drive.environment[..., keep])
 
 
@@ -482,7 +530,7 @@ def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrame
     if _is_traced((frames, gnss)):
         return frames, gnss
     imu, chassis, dt = (np.asarray(a) for a in frames)
-    z, std, sats, dop, solution_type, available = (np.asarray(a) for a in gnss)
+    z, std, sats, dop, solution_type, available, latency = (np.asarray(a) for a in gnss)
     quality = (std, sats, dop)
     good = (
         np.all(np.abs(imu) <= _IMU_BOUNDS)
@@ -491,6 +539,7 @@ def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrame
         and np.all(np.abs(np.where(np.isnan(z), 0.0, z)) <= _Z_BOUNDS)
         and all(np.all(_quality(q) >= 0) for q in quality)
         and np.all((solution_type >= min(SolutionType)) & (solution_type <= max(SolutionType)))
+        and np.all((latency >= 0) & (latency <= MAX_LATENCY))
     )
     if not good:
         refuse_first("frames.dt", ~(np.isfinite(dt) & (dt > 0) & (dt <= MAX_DT)), dt,
@@ -505,6 +554,8 @@ def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrame
             refuse_first(field, values < 0, values, ">= 0 or NaN (not reported)")
         refuse_first("gnss.solution_type", ~np.isin(solution_type, [int(s) for s in SolutionType]),
                 solution_type, f"one of {[int(s) for s in SolutionType]}")
+        refuse_first("gnss.latency", ~((latency >= 0) & (latency <= MAX_LATENCY)), latency,
+                     f"a fix age in [0, {MAX_LATENCY}] s", " (milliseconds, or a clock offset?)")
 
     lost = available & ~np.isfinite(z[..., :2]).all(-1)
     if np.any(lost):

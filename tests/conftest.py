@@ -59,6 +59,7 @@ def synthetic_drive(num_cycles: int, r: int = 20, seed: int = 0, batch: int | No
         dop=np.full(available.shape, 1.2, np.float32),
         solution_type=np.full(available.shape, int(schema.SolutionType.SINGLE), np.int32),
         available=available,
+        latency=np.zeros(available.shape, np.float32),
     )
     frames = schema.SensorFrames(imu.astype(np.float32), chassis.astype(np.float32), dt)
     return schema.Drive(
