@@ -13,7 +13,7 @@ from absl import app, flags, logging
 from ml_collections import config_flags
 
 from configs import default
-from jaxfuse import training
+from jaxfuse import pipeline, training
 
 _CONFIG = config_flags.DEFINE_config_file(
     "config", str(Path(__file__).parent / "configs" / "default.py"), "Configuration file."
@@ -27,7 +27,7 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)  # Orbax logs every save at INFO
     training.check_config(_CONFIG.value, default.get_config())
     if _EVALUATE.value:
-        training.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+        pipeline.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
     else:
         training.train(_CONFIG.value, _WORKDIR.value)
 

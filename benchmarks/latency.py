@@ -72,6 +72,7 @@ def synthetic_cycles(num_cycles: int, r: int, batch: int | None = None, seed: in
         dop=np.ones((*lead, num_cycles), np.float32),
         solution_type=np.full((*lead, num_cycles), 4, np.int32),
         available=np.ones((*lead, num_cycles), bool),
+        latency=np.full((*lead, num_cycles), 0.08, np.float32),
     )
     return schema.Cycles(schema.SensorFrames(imu, chassis, dt), gnss)
 
@@ -203,7 +204,7 @@ def methods(model_config) -> dict:
     return {
         "ours": evaluate.learned_method(model, jf.init_params(model, jax.random.key(0))),
         "ekf_paper": ekf.paper_method(),
-        "ekf_tuned": ekf.tuned_method(ekf.tuned_initial_params(), model.gnss_delay_steps),
+        "ekf_tuned": ekf.tuned_method(ekf.tuned_initial_params()),
         "agrobot": agrobot.method(agrobot.init_params(jax.random.key(0))),
     }
 

@@ -26,8 +26,6 @@ def get_model_config() -> ml_collections.ConfigDict:
     m.dropout = 0.1
     # c of eq:inno: the innovation at which tanh starts to saturate (m, m, m/s, rad).
     m.innovation_scale = (5.0, 5.0, 1.0, 0.2)
-    # The receiver's fix latency in prediction steps (set from the data in get_config).
-    m.gnss_delay_steps = 0
     # sigmoid(-1) = 0.27: the untrained filter trusts GNSS a little, like a cautious EKF.
     m.gain_logit_init = -1.0
     # Fixed input divisors: typical magnitudes of each channel (schema order).
@@ -61,14 +59,28 @@ def get_train_config() -> ml_collections.ConfigDict:
     t.warmup_steps = 20
     t.batch_size = 64
     # Stage 1: 5 s segments; stage 2: fine-tuning on 20 s segments (paper: 3000 + 600
-    # epochs; here sized for ~20 minutes on 2 cores).
-    t.short_epochs = 40
-    t.long_epochs = 30
+    # epochs; here sized for ~15 minutes on 2 cores: 75 x 32 + 12 x 20 steps).
+    t.short_epochs = 32
+    t.long_epochs = 20
     t.log_every = 5
-    t.checkpoint_every = 25
+    t.checkpoint_every = 100
     t.keep_checkpoints = 3
     t.validation_segments = 32
     return t
+
+
+def get_augment_config() -> ml_collections.ConfigDict:
+    """Training-time randomisation of the receiver's reports (jaxfuse.augment)."""
+    a = ml_collections.ConfigDict()
+    # Each quality field absent in a quarter of the segments, all at once in 15 %: about
+    # 1 in 5 segments looks like a logger that reports none (comma2k19's u-blox).
+    a.mask_prob = 0.25
+    a.all_absent_prob = 0.15
+    # About one wild fix per 20 s segment (100 epochs); half claim RTK fixed with 2 cm.
+    a.outlier_prob = 0.01
+    a.outlier_range_m = (20.0, 5000.0)
+    a.outlier_good_flags = 0.5
+    return a
 
 
 def get_baselines_config() -> ml_collections.ConfigDict:
@@ -86,14 +98,9 @@ def get_config() -> ml_collections.ConfigDict:
     config.model = get_model_config()
     config.loss = get_loss_config()
     config.train = get_train_config()
+    config.augment = get_augment_config()
     config.baselines = get_baselines_config()
     from jaxfuse.sim.config import get_data_config
 
     config.data = get_data_config("default")
-    config.model.gnss_delay_steps = gnss_delay_steps(config.data)
     return config
-
-
-def gnss_delay_steps(data: ml_collections.ConfigDict) -> int:
-    """The simulated receiver's fix latency in prediction steps (80 ms -> 8 at 100 Hz)."""
-    return round(data.gnss.latency_s * data.imu_rate_hz)

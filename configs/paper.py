@@ -34,5 +34,4 @@ def get_config():
     from jaxfuse.sim.config import get_data_config
 
     config.data = get_data_config("paper")
-    config.model.gnss_delay_steps = default.gnss_delay_steps(config.data)
     return config

@@ -18,7 +18,6 @@ def get_model_config():
 def get_config():
     config = default.get_config()
     config.model = get_model_config()
-    config.model.gnss_delay_steps = default.gnss_delay_steps(config.data)
     t = config.train
     t.batch_size = 4
     t.short_epochs = 1

@@ -24,14 +24,21 @@ same inputs; the learned filter never sees the truth after that. The report fold
 With ``--comma2k19`` (a comma2k19 segment folder) or ``--drive`` (a log in the open format
 of :mod:`jaxfuse.io.logformat`) the same methods run on that real drive instead, as one
 whole drive (split ``comma2k19`` or ``drive``) and cut into 20 s windows each initialised
-from the truth (``comma2k19_20s`` / ``drive_20s``). Those readers place fixes at their
-measurement times (comma2k19: latency estimated and removed), so the filters run there
-with no fix delay. The simulator-trained model runs as it is, without fine-tuning.
+from the truth (``comma2k19_20s`` / ``drive_20s``). Each fix carries its latency
+(``gnss.latency``: from the log's meta, or estimated by the reader), which the learned
+filter and the tuned EKF compensate. The simulator-trained model runs as it is, without
+fine-tuning.
+
+On the simulator's test split, which mixes receiver profiles, ``table.md`` and
+``metrics.json`` (``test_by_receiver``) also break the errors down by profile; the profile
+held out of training (``config.data.gnss.held_out``) is marked zero-shot.
 
 All numbers come from :func:`jaxfuse.metrics.compute_metrics` (RMSE over all frames of all
-segments). Tuned-EKF parameters and Agrobot weights are read from ``--ekf_params`` and
-``--agrobot``, by default from ``WORKDIR/baselines`` next to the checkpoint; a missing one
-is fitted or trained there first (:func:`prepare_baselines`).
+segments). The model is built from the config saved with the checkpoint (an explicit
+``--config`` that disagrees is refused); restoring only reads. Tuned-EKF parameters and
+Agrobot weights are read from ``--ekf_params`` and ``--agrobot``, by default from
+``WORKDIR/baselines`` next to the checkpoint, where the main job fitted them
+(:mod:`jaxfuse.baselines.prepare`).
 """
 
 from __future__ import annotations
@@ -41,12 +48,11 @@ import time
 from pathlib import Path
 
 import jax
-import ml_collections
 import numpy as np
 
 from jaxfuse import filter as jf
 from jaxfuse import metrics, schema
-from jaxfuse.baselines import Method, agrobot, ekf, fit_ekf, gnss, run_method
+from jaxfuse.baselines import Method, agrobot, ekf, gnss, run_method
 
 METHOD_LABELS = {
     "gnss": "GNSS",
@@ -60,7 +66,7 @@ METHOD_LABELS = {
 # Update-rate ablation: GNSS decimation factor of each learned-filter row (5 Hz data).
 RATE_FACTORS = {"ours_5hz": 1, "ours_2.5hz": 2, "ours_1hz": 5}
 TRIP_METHODS = ("gnss", "ekf_tuned", "ours_5hz")
-EKF_FILE = "ekf_tuned.json"
+EKF_FILE = "ekf_tuned.json"  # in WORKDIR/baselines, as jaxfuse.baselines.prepare writes them
 AGROBOT_DIR = "agrobot"
 
 
@@ -74,46 +80,13 @@ def learned_method(model, params) -> Method:
     )
 
 
-def prepare_baselines(config: ml_collections.ConfigDict, directory: Path) -> tuple[Path, Path]:
-    """Fit the tuned EKF and train Agrobot on the training splits, unless ``directory``
-    already holds them; returns (EKF params path, Agrobot directory)."""
-    from jaxfuse.sim import datasets  # the simulator is the default data
-
-    directory.mkdir(parents=True, exist_ok=True)
-    ekf_path, agrobot_dir = directory / EKF_FILE, directory / AGROBOT_DIR
-    b = config.baselines
-    drives = None
-    if not ekf_path.exists() or not (agrobot_dir / agrobot.PARAMS_FILE).exists():
-        drives = [datasets.generate_split(config.data, s) for s in ("train_long", "train_short")]
-    if not ekf_path.exists():
-        start = time.perf_counter()
-        settings = fit_ekf.FitSettings(steps=b.ekf_fit_steps, seed=config.seed)
-        params, history = fit_ekf.fit(
-            drives, config.loss, settings, delay_steps=config.model.gnss_delay_steps
-        )
-        ekf.save_params(params, str(ekf_path), {"loss": history, "settings": settings._asdict(),
-                                                "wall_s": time.perf_counter() - start})
-        print(f"Fitted the tuned EKF in {time.perf_counter() - start:.0f} s -> {ekf_path}")
-    if not (agrobot_dir / agrobot.PARAMS_FILE).exists():
-        start = time.perf_counter()
-        settings = agrobot.TrainSettings(
-            steps=b.agrobot_steps, max_windows=b.agrobot_max_windows, seed=config.seed
-        )
-        inputs, targets = agrobot.training_windows(drives, settings.max_windows, settings.seed)
-        params, history = agrobot.train(inputs, targets, settings)
-        agrobot.save(params, str(agrobot_dir), {"loss": history, "settings": settings._asdict(),
-                                                "wall_s": time.perf_counter() - start})
-        print(f"Trained Agrobot in {time.perf_counter() - start:.0f} s -> {agrobot_dir}")
-    return ekf_path, agrobot_dir
-
-
-def baseline_methods(ekf_params_path: Path, agrobot_dir: Path, delay_steps: int):
-    """The baselines; the tuned EKF compensates the fix latency as the learned filter
-    does (``delay_steps``), the paper's EKF does not."""
+def baseline_methods(ekf_params_path: Path, agrobot_dir: Path):
+    """The baselines; the tuned EKF compensates each fix's latency as the learned filter
+    does, the paper's EKF does not."""
     return {
         "gnss": gnss.method(),
         "ekf_paper": ekf.paper_method(),
-        "ekf_tuned": ekf.tuned_method(ekf.load_params(str(ekf_params_path)), delay_steps),
+        "ekf_tuned": ekf.tuned_method(ekf.load_params(str(ekf_params_path))),
         "agrobot": agrobot.method(agrobot.load(str(agrobot_dir))),
     }
 
@@ -132,6 +105,39 @@ def metrics_of(results) -> dict[str, metrics.Metrics]:
         key: metrics.compute_metrics(est, drive, method.has_heading)
         for key, (est, drive, method) in results.items()
     }
+
+
+def metrics_by_group(results, groups: np.ndarray) -> dict[str, dict[str, metrics.Metrics]]:
+    """``{group: {method: Metrics}}`` over the segments of each group (``groups``: one
+    label per segment of the batched drive, e.g. the receiver profile)."""
+    out = {}
+    for group in dict.fromkeys(groups.tolist()):
+        rows = np.flatnonzero(groups == group)
+        pick = lambda tree, rows=rows: jax.tree.map(lambda a: np.asarray(a)[rows], tree)
+        out[group] = {
+            key: metrics.compute_metrics(pick(est), pick(drive), method.has_heading)
+            for key, (est, drive, method) in results.items()
+        }
+    return out
+
+
+def format_groups(by_group: dict[str, dict[str, metrics.Metrics]], title: str,
+                  held_out: str | None = None) -> str:
+    """Markdown: position / speed / heading RMSE per method (rows) and group (columns)."""
+    groups = list(by_group)
+    keys = [k for k in METHOD_LABELS if all(k in by_group[g] for g in groups)]
+    named = [f"{g} (zero-shot)" if g == held_out else g for g in groups]
+    lines = [f"## {title}", "", "| Method | " + " | ".join(named) + " |",
+             "|---" * (1 + len(groups)) + "|"]
+    for k in keys:
+        cells = []
+        for g in groups:
+            m = by_group[g][k]
+            cells.append(f"{_cell(m.position_rmse, 3)} / {_cell(m.speed_rmse, 3)} / "
+                         f"{_cell(m.heading_rmse, 3)}")
+        lines.append(f"| {METHOD_LABELS[k]} | " + " | ".join(cells) + " |")
+    lines += ["", "Each cell: position (m) / speed (m/s) / heading (rad) RMSE."]
+    return "\n".join(lines) + "\n"
 
 
 def metrics_dict(m: metrics.Metrics) -> dict:
@@ -194,7 +200,7 @@ def format_report(all_metrics: dict[str, dict[str, metrics.Metrics]]) -> str:
 def evaluate(model, params, ekf_params_path: Path, agrobot_dir: Path,
              datasets_: dict[str, schema.Drive]):
     """Run every method on each named drive; returns (metrics, raw results)."""
-    methods = baseline_methods(ekf_params_path, agrobot_dir, model.gnss_delay_steps)
+    methods = baseline_methods(ekf_params_path, agrobot_dir)
     learned = learned_method(model, params)
     all_metrics, all_results = {}, {}
     for name, drive in datasets_.items():
@@ -204,14 +210,24 @@ def evaluate(model, params, ekf_params_path: Path, agrobot_dir: Path,
     return all_metrics, all_results
 
 
-def write_report(all_metrics, all_results, out_dir: Path, trip_name: str | None = "trip"):
-    """table.md, metrics.json and the figures into ``out_dir``; returns the table."""
+def write_report(all_metrics, all_results, out_dir: Path, trip_name: str | None = "trip",
+                 by_receiver: dict | None = None, held_out: str | None = None):
+    """table.md, metrics.json and the figures into ``out_dir``; returns the table.
+
+    ``by_receiver`` (``{profile: {method: Metrics}}`` on the test split) adds a table and
+    ``metrics.json``'s ``test_by_receiver``; ``held_out`` names the zero-shot profile."""
     from jaxfuse import plots  # matplotlib only when writing a report
 
     out_dir.mkdir(parents=True, exist_ok=True)
     table = format_report(all_metrics)
-    (out_dir / "table.md").write_text(table)
     as_json = {s: {k: metrics_dict(m) for k, m in ms.items()} for s, ms in all_metrics.items()}
+    if by_receiver:
+        table += "\n" + format_groups(
+            by_receiver, "test: RMSE per receiver profile", held_out)
+        as_json["test_by_receiver"] = {
+            g: {k: metrics_dict(m) for k, m in ms.items()} for g, ms in by_receiver.items()}
+        as_json["held_out_receiver"] = held_out
+    (out_dir / "table.md").write_text(table)
     (out_dir / "metrics.json").write_text(json.dumps(as_json, indent=1))
     first = next(iter(all_results))
     first_results = all_results[first]
@@ -229,24 +245,21 @@ def write_report(all_metrics, all_results, out_dir: Path, trip_name: str | None 
     return table
 
 
-def evaluate_and_report(config, model, params, out_dir: Path, baselines_dir: Path,
-                        cache_dir: Path, ekf_params_path: Path | None = None,
-                        agrobot_dir: Path | None = None):
-    """The simulator's test set and trip: Table II, metrics.json and the figures.
-
-    Tuned-EKF parameters and Agrobot weights default to ``baselines_dir`` (fitted and
-    trained there when missing)."""
+def evaluate_and_report(config, model, params, out_dir: Path, cache_dir: Path,
+                        ekf_params_path: Path, agrobot_dir: Path):
+    """The simulator's test set and trip: Table II, the per-receiver table, metrics.json
+    and the figures. The baselines are read from ``ekf_params_path`` and ``agrobot_dir``
+    (fitted by :func:`jaxfuse.baselines.prepare.prepare_baselines`)."""
     from jaxfuse.sim import datasets
 
     start = time.perf_counter()
-    if ekf_params_path is None or agrobot_dir is None:
-        default_ekf, default_agrobot = prepare_baselines(config, baselines_dir)
-        ekf_params_path = ekf_params_path or default_ekf
-        agrobot_dir = agrobot_dir or default_agrobot
     data = {split: datasets.load_or_generate(config.data, split, str(cache_dir))
             for split in ("test", "trip")}
     all_metrics, all_results = evaluate(model, params, ekf_params_path, agrobot_dir, data)
-    table = write_report(all_metrics, all_results, Path(out_dir))
+    by_receiver = metrics_by_group(all_results["test"],
+                                   datasets.segment_receivers(config.data, "test"))
+    table = write_report(all_metrics, all_results, Path(out_dir), by_receiver=by_receiver,
+                         held_out=config.data.gnss.held_out)
     print(table)
     print(f"Report written to {out_dir} in {time.perf_counter() - start:.0f} s.")
     return all_metrics
@@ -260,7 +273,6 @@ def evaluate_real_drive(config, model, params, drive: schema.Drive, name: str, o
     """A real drive (no batch axis), whole and in 20 s windows: the report of
     :func:`evaluate_and_report` under the split names ``name`` and ``name + "_20s"``."""
     start = time.perf_counter()
-    model = model.clone(gnss_delay_steps=0)  # the readers already removed the latency
     drive = schema.trim_epochs(drive, int(np.lcm.reduce(list(RATE_FACTORS.values()))))
     whole = jax.tree.map(lambda a: np.asarray(a)[None], drive)
     dt = float(np.median(drive.frames.dt))
@@ -291,27 +303,30 @@ def main(argv):
     training.check_config(config, default.get_config())
     checkpoint = Path(FLAGS.checkpoint).absolute()
     workdir = _workdir_of(checkpoint)
-    model, params = training.restore_params(checkpoint, config)
+    # The model comes from the checkpoint; an explicit --config must agree with it.
+    model, params = training.restore_params(
+        checkpoint, config if FLAGS["config"].present else None, set_aside=False)
     baselines_dir = workdir / "baselines"
-    real = FLAGS.comma2k19 or FLAGS.drive
-    if real:
+    ekf_path = Path(FLAGS.ekf_params) if FLAGS.ekf_params else baselines_dir / EKF_FILE
+    agrobot_dir = Path(FLAGS.agrobot) if FLAGS.agrobot else baselines_dir / AGROBOT_DIR
+    for path in (ekf_path, agrobot_dir):
+        if not path.exists():
+            raise FileNotFoundError(
+                f"{path}: no fitted baseline; the main job (train.py) fits them into "
+                f"WORKDIR/baselines, or pass --ekf_params and --agrobot")
+    if FLAGS.comma2k19 or FLAGS.drive:
         from jaxfuse import io  # the readers, only when a real log is asked for
 
-        ekf_path, agrobot_dir = prepare_baselines(config, baselines_dir)
         if FLAGS.comma2k19:
             drive, name = io.read_comma2k19_segment(FLAGS.comma2k19, gnss_rate=5.0).drive, (
                 "comma2k19")
         else:
             drive, name = io.read_drive(FLAGS.drive), "drive"
-        evaluate_real_drive(config, model, params, drive, name, Path(FLAGS.out),
-                            Path(FLAGS.ekf_params) if FLAGS.ekf_params else ekf_path,
-                            Path(FLAGS.agrobot) if FLAGS.agrobot else agrobot_dir)
+        evaluate_real_drive(config, model, params, drive, name, Path(FLAGS.out), ekf_path,
+                            agrobot_dir)
         return
-    evaluate_and_report(
-        config, model, params, Path(FLAGS.out), baselines_dir, workdir / "data_cache",
-        ekf_params_path=Path(FLAGS.ekf_params) if FLAGS.ekf_params else None,
-        agrobot_dir=Path(FLAGS.agrobot) if FLAGS.agrobot else None,
-    )
+    evaluate_and_report(config, model, params, Path(FLAGS.out), workdir / "data_cache",
+                        ekf_path, agrobot_dir)
 
 
 if __name__ == "__main__":

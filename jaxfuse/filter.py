@@ -8,10 +8,11 @@ One cycle (Fig. 3 of the paper):
    (:func:`jaxfuse.physics.rollout`).
 3. MeasurementNet and the classifier read the epoch; FusionNet reads R_n, the last m
    motion features (a window carried across cycles, so any R works, also R < m), the
-   normalised innovation and its hidden state, and the gated update gives X_upd. A fix
-   with latency is compared with the prediction at its measurement time
-   (``model.gnss_delay_steps`` before the epoch) and its innovation corrects X_pred;
-   with no delay this is the paper's r = z - H X_pred.
+   normalised innovation (and its size, :func:`jaxfuse.nets.innovation_features`) and its
+   hidden state, and the gated update gives X_upd. A fix with latency (data:
+   ``gnss.latency``, per epoch) is compared with the prediction at its measurement time
+   (:func:`jaxfuse.schema.state_at_fix`) and its innovation corrects X_pred; with no
+   latency this is the paper's r = z - H X_pred.
 
 What reads only the inputs (MotionNet, MeasurementNet's dense layers, the window's block
 of FusionNet's encoder) depends on no carried state, so :func:`input_features` computes it
@@ -22,7 +23,9 @@ The outer recurrence is a ``lax.scan`` over cycles. R is static per compiled fun
 (from shapes), so a model trained at 5 Hz (R = 20) runs unchanged at 2.5 Hz (R = 40) and
 1 Hz (R = 100).
 
-Epochs with no GNSS message: the update is skipped (X_upd = X_pred) and *both* LSTMs hold
+Epochs with no GNSS message, and fixes whose own flags say there is no geometry
+(:func:`jaxfuse.schema.has_geometry`: the stale and dead-reckoned fixes receivers emit
+in tunnels): the update is skipped (X_upd = X_pred) and *both* LSTMs hold
 their state, as if the epoch never happened; the motion window still advances, since
 the motion did happen. A component of z that is NaN is unobserved: its innovation is zero,
 so its gated correction is zero. Missing values are replaced before any arithmetic, so no
@@ -48,7 +51,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfuse import physics, schema
+from jaxfuse import nets, physics, schema
 from jaxfuse.nets import FusionModel, LstmCarry
 
 
@@ -75,7 +78,8 @@ class FilterOutputs(NamedTuple):
       predicted: ``[R, 4]`` state after each prediction step.
       updated: ``[4]`` state after the update (= predicted[-1] without a message).
       validity_logits: ``[3]`` MeasurementClassifier logits (position, speed, heading).
-      gain: ``[4]`` w = sigmoid(o), zero where the epoch was skipped.
+      gain: ``[4]`` w = sigmoid(o), zero where the epoch was skipped (no message, or no
+        geometry by its flags).
     """
 
     predicted: chex.Array
@@ -100,6 +104,7 @@ def init_params(model: FusionModel, rng: chex.PRNGKey) -> chex.ArrayTree:
         dop=jnp.ones(()),
         solution_type=jnp.zeros((), jnp.int32),
         available=jnp.ones((), bool),
+        latency=jnp.zeros(()),
     )
     return model.init(rng, jnp.zeros(schema.IMU_DIM), jnp.zeros(schema.CHASSIS_DIM), gnss)
 
@@ -202,13 +207,13 @@ def _update(
     predicted = physics.rollout(carry.state, u_hat, frames.dt)
     x_pred = predicted[-1]
 
-    x_measured = schema.state_at_fix(predicted, model.gnss_delay_steps)
-    available = gnss.available
+    x_measured = schema.state_at_fix(carry.state, predicted, frames.dt, gnss.latency)
+    available = schema.usable(gnss)
     observed = available & jnp.isfinite(gnss.z)
     z = jnp.where(observed, gnss.z, x_measured)  # unobserved components: zero innovation
     r = physics.innovation(z, x_measured)
     c = jnp.asarray(model.innovation_scale, jnp.float32)
-    r_tilde = physics.normalize_innovation(r, c)
+    innovation = nets.innovation_features(r, c)
 
     meas_lstm, feature, logits = model.apply(
         params, carry.measurement_lstm, features.measurement_encoding, method="measure"
@@ -218,7 +223,7 @@ def _update(
         carry.fusion_lstm,
         feature,
         features.projected_windows,
-        r_tilde,
+        innovation,
         deterministic,
         method="fuse",
         rngs=None if deterministic else {"dropout": dropout_rng},

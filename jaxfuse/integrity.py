@@ -9,6 +9,7 @@ disk later (truncated, bytes flipped) is detected instead of read as whole.
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import tempfile
 from collections.abc import Callable
@@ -50,3 +51,86 @@ def tree_digest(tree) -> str:
         sha.update(f"{array.dtype.str}{array.shape}".encode())
         sha.update(array.tobytes())
     return sha.hexdigest()
+
+
+class DamagedFileError(ValueError):
+    """A saved file that cannot be trusted: truncated, not of its format, or its content
+    digest does not match. Names the file (``path``) so the caller can rebuild it."""
+
+    def __init__(self, path: str | os.PathLike, reason: str):
+        self.path = os.fspath(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: damaged or incomplete file ({reason}); delete it "
+                         f"or write it again")
+
+
+def write_json_record(path: str | os.PathLike, fmt: str, arrays: dict[str, np.ndarray],
+                      metadata: dict) -> None:
+    """Write ``{"format", "digest", "arrays", "metadata"}`` as JSON, atomically; the
+    digest (:func:`tree_digest`) covers the arrays as float32 and their names."""
+    arrays = {k: np.asarray(v, np.float32) for k, v in arrays.items()}
+    record = {
+        "format": fmt,
+        "digest": _named_digest(arrays),
+        "arrays": {k: v.tolist() for k, v in arrays.items()},
+        "metadata": metadata,
+    }
+    text = json.dumps(record, indent=1).encode()
+    atomic_write(path, lambda f: f.write(text))
+
+
+def read_json_record(path: str | os.PathLike, fmt: str) -> dict[str, np.ndarray]:
+    """The arrays of a file written by :func:`write_json_record` (float32).
+
+    Raises:
+      DamagedFileError: not JSON (truncated), another format, or a digest mismatch.
+      FileNotFoundError: no file.
+    """
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        record = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DamagedFileError(path, f"not valid JSON: {e}") from e
+    if not isinstance(record, dict) or record.get("format") != fmt:
+        found = record.get("format") if isinstance(record, dict) else type(record).__name__
+        raise DamagedFileError(path, f"expected format {fmt!r}, found {found!r}")
+    try:
+        arrays = {k: np.asarray(v, np.float32) for k, v in record["arrays"].items()}
+    except (KeyError, AttributeError, TypeError, ValueError) as e:
+        raise DamagedFileError(path, f"unreadable arrays ({e})") from e
+    if _named_digest(arrays) != record.get("digest"):
+        raise DamagedFileError(path, "content digest does not match")
+    return arrays
+
+
+def _named_digest(arrays: dict[str, np.ndarray]) -> str:
+    sha = hashlib.sha256(repr(sorted(arrays)).encode())
+    sha.update(tree_digest(arrays).encode())
+    return sha.hexdigest()
+
+
+_BYTES_MAGIC = b"jaxfuse-sha256 "
+
+
+def write_bytes_record(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` atomically behind a header line holding its SHA-256."""
+    header = _BYTES_MAGIC + hashlib.sha256(data).hexdigest().encode() + b"\n"
+    atomic_write(path, lambda f: (f.write(header), f.write(data)))
+
+
+def read_bytes_record(path: str | os.PathLike) -> bytes:
+    """The data of a file written by :func:`write_bytes_record`, its digest checked.
+
+    Raises:
+      DamagedFileError: no header (an old or foreign file), truncated, or bytes changed.
+      FileNotFoundError: no file.
+    """
+    with open(path, "rb") as f:
+        raw = f.read()
+    header, newline, data = raw.partition(b"\n")
+    if not newline or not header.startswith(_BYTES_MAGIC):
+        raise DamagedFileError(path, "no digest header")
+    if hashlib.sha256(data).hexdigest().encode() != header[len(_BYTES_MAGIC):]:
+        raise DamagedFileError(path, "content digest does not match (truncated or changed)")
+    return data

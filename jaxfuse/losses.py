@@ -164,10 +164,12 @@ def total_loss(
     )
     truth_at_epochs = schema.epoch_truth(drive)
     labels = validity_labels(drive.gnss.z, truth_at_epochs, config.validity_thresholds)
-    e = validity_loss(validity_logits, labels, drive.gnss.available)
+    # Fixes whose flags deny their geometry are skipped by the filter like missing epochs.
+    usable = schema.usable(drive.gnss)
+    e = validity_loss(validity_logits, labels, usable)
     f = absolute_loss(outputs_updated, truth_at_epochs, config.beta, config.huber_delta)
     g = jnp.zeros(()) if gain is None else gain_validity_loss(
-        gain, labels, drive.gnss.available).sum()
+        gain, labels, usable).sum()
     relative, validity, absolute = d.sum(), e.sum(), f.sum()
     total = (
         config.relative_weight * relative

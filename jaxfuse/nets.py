@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from jaxfuse import schema
+from jaxfuse import physics, schema
 
 LstmCarry = tuple[chex.Array, chex.Array]  # (c, h), each [..., hidden]
 
@@ -185,6 +185,9 @@ class MeasurementClassifier(nn.Module):
 class FusionNet(nn.Module):
     """``eq:fusion_net``: o_n = F(R_n, Q window, tilde r_n, V_{n-1}).
 
+    Beside tilde r_n it reads the innovation's size on a log scale
+    (:func:`jaxfuse.physics.innovation_size`), which tanh saturates away.
+
     A one-layer MLP encoder, an LSTM and a three-layer MLP decoder (two hidden layers and
     the output layer). The encoder's dense layer over [R_n, window, tilde r_n] is held as
     two blocks of one matrix: the window's block (:meth:`project_window`) depends on the
@@ -200,7 +203,7 @@ class FusionNet(nn.Module):
     dropout: float
     gain_logit_init: float
     window_size: int  # m * F: the flattened window's width
-    step_inputs: int  # Dm + 4: R_n and tilde r_n
+    step_inputs: int  # Dm + 8: R_n, tilde r_n and the innovation's size
 
     def setup(self):
         fan_in = self.window_size + self.step_inputs
@@ -227,7 +230,7 @@ class FusionNet(nn.Module):
 
     def step(self, carry: LstmCarry, x: chex.Array, projected_window: chex.Array,
              deterministic: bool) -> tuple[LstmCarry, chex.Array]:
-        """x: ``[..., Dm + 4]`` = [R_n, tilde r_n]; returns (carry, o ``[..., 4]``)."""
+        """x: ``[..., Dm + 8]`` = [R_n, innovation features]; returns (carry, o ``[..., 4]``)."""
         hidden = nn.relu(self.step_block(x) + projected_window)
         hidden = self.encoder_dropout(hidden, deterministic)
         carry, h = self.cell(carry, hidden)
@@ -250,7 +253,6 @@ class FusionModel(nn.Module):
       fusion_encoder, fusion_lstm, fusion_decoder: FusionNet (decoder: its hidden widths).
       motion_window: m, how many motion features FusionNet reads (20).
       innovation_scale: ``(4,)`` c of ``eq:inno`` (m, m, m/s, rad).
-      gnss_delay_steps: the receiver's fix latency in prediction steps (static).
       gain_logit_init: initial o, so the untrained gain is sigmoid of it.
       dropout: rate in every MLP.
     """
@@ -267,7 +269,6 @@ class FusionModel(nn.Module):
     fusion_decoder: Sequence[int]
     motion_window: int
     innovation_scale: Sequence[float]
-    gnss_delay_steps: int
     gain_logit_init: float
     dropout: float
 
@@ -284,7 +285,7 @@ class FusionModel(nn.Module):
             self.dropout,
             self.gain_logit_init,
             window_size=self.motion_window * self.motion_feature_dim,
-            step_inputs=self.measurement_lstm + schema.STATE_DIM,
+            step_inputs=self.measurement_lstm + INNOVATION_FEATURES,
         )
 
     @property
@@ -331,12 +332,13 @@ class FusionModel(nn.Module):
         carry: LstmCarry,
         measurement_feature: chex.Array,
         projected_window: chex.Array,
-        normalized_innovation: chex.Array,
+        innovation_features: chex.Array,
         deterministic: bool = True,
     ):
-        """FusionNet: (carry, R ``[..., Dm]``, projected window ``[..., encoder]``, tilde r
-        ``[..., 4]``) -> (carry, o ``[..., 4]``)."""
-        x = jnp.concatenate([measurement_feature, normalized_innovation], axis=-1)
+        """FusionNet: (carry, R ``[..., Dm]``, projected window ``[..., encoder]``, the
+        innovation features ``[..., 8]`` of :func:`innovation_features`) -> (carry, o
+        ``[..., 4]``)."""
+        x = jnp.concatenate([measurement_feature, innovation_features], axis=-1)
         return self.fusion_net.step(carry, x, projected_window, deterministic)
 
     def __call__(self, imu, chassis, gnss: schema.GnssEpochs, deterministic: bool = True):
@@ -351,7 +353,7 @@ class FusionModel(nn.Module):
             self.initial_lstm_carry(self.fusion_lstm, batch),
             feature,
             self.project_window(window),
-            jnp.zeros((*batch, schema.STATE_DIM)),
+            jnp.zeros((*batch, INNOVATION_FEATURES)),
             deterministic,
         )
 
@@ -359,6 +361,17 @@ class FusionModel(nn.Module):
     def initial_lstm_carry(hidden: int, batch_shape: tuple[int, ...] = ()) -> LstmCarry:
         zeros = jnp.zeros((*batch_shape, hidden), jnp.float32)
         return zeros, zeros
+
+
+INNOVATION_FEATURES = 2 * schema.STATE_DIM
+
+
+def innovation_features(r: chex.Array, c: chex.Array) -> chex.Array:
+    """What FusionNet reads of the innovation r ``[..., 4]``: tilde r = tanh(r / c)
+    (``eq:inno``) and log(1 + |r| / c), ``[..., 8]``."""
+    return jnp.concatenate(
+        [physics.normalize_innovation(r, c), physics.innovation_size(r, c)], axis=-1
+    )
 
 
 # Scales of the GNSS quality inputs: typical magnitudes, so inputs are O(1).
@@ -428,7 +441,6 @@ def make_model(config: ml_collections.ConfigDict) -> FusionModel:
         fusion_decoder=tuple(config.fusion_decoder),
         motion_window=config.motion_window,
         innovation_scale=tuple(config.innovation_scale),
-        gnss_delay_steps=config.gnss_delay_steps,
         gain_logit_init=config.gain_logit_init,
         dropout=config.dropout,
     )

@@ -8,7 +8,8 @@ Equation labels refer to ``paper.tex``:
 
 * ``eq:pred_ctra`` -> :func:`motion_step`, and :func:`rollout` for a window of steps;
 * ``eq:loss_rel``'s pi(.,.) -> :func:`state_difference`;
-* ``eq:inno`` -> :func:`innovation` and :func:`normalize_innovation`;
+* ``eq:inno`` -> :func:`innovation` and :func:`normalize_innovation`; beside it
+  :func:`innovation_size`, the unsaturated view FusionNet also reads (not in the paper);
 * ``eq:fuse`` -> :func:`gated_update`.
 """
 
@@ -40,11 +41,12 @@ def motion_step(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
     Args:
       state: ``[..., 4]`` X_{k-1}.
       u: ``[..., 3]`` control [v, a, omega] of step k.
-      dt: ``[...]`` seconds.
+      dt: ``[...]`` seconds (a Python float works too).
 
     Returns:
       ``[..., 4]`` X_k, heading wrapped to [-pi, pi).
     """
+    dt = jnp.asarray(dt, state.dtype)
     psi = state[..., _HEADING]
     increment = jnp.stack(
         [jnp.cos(psi) * u[..., 0], jnp.sin(psi) * u[..., 0], u[..., 1], u[..., 2]], axis=-1
@@ -63,11 +65,12 @@ def rollout(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
     Args:
       state: ``[..., 4]`` state before the window.
       u: ``[..., R, 3]`` controls.
-      dt: ``[..., R]`` seconds.
+      dt: ``[..., R]`` seconds, or one scalar step length for every step.
 
     Returns:
       ``[..., R, 4]`` the state after each step, heading wrapped.
     """
+    dt = jnp.broadcast_to(jnp.asarray(dt, state.dtype), u.shape[:-1])
     speed = state[..., None, 2] + jnp.cumsum(u[..., 1] * dt, axis=-1)
     heading = state[..., None, _HEADING] + jnp.cumsum(u[..., 2] * dt, axis=-1)
     heading_before = jnp.concatenate(
@@ -80,7 +83,9 @@ def rollout(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
 
 
 def motion_jacobian(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
-    """d motion_step / d state, ``[..., 4, 4]`` (for the EKF baselines)."""
+    """d motion_step / d state, ``[..., 4, 4]`` (for the EKF baselines); dt as in
+    :func:`motion_step`."""
+    dt = jnp.asarray(dt, state.dtype)
     psi = state[..., _HEADING]
     travel = u[..., 0] * dt
     eye = jnp.broadcast_to(jnp.eye(4, dtype=state.dtype), (*psi.shape, 4, 4))
@@ -110,6 +115,17 @@ def innovation(z: chex.Array, x_pred: chex.Array) -> chex.Array:
 def normalize_innovation(r: chex.Array, c: chex.Array) -> chex.Array:
     """tilde r = tanh(r / c), ``eq:inno``; c is ``[4]`` (or broadcastable) and > 0."""
     return jnp.tanh(r / c)
+
+
+def innovation_size(r: chex.Array, c: chex.Array) -> chex.Array:
+    """log(1 + |r| / c), ``[..., 4]``: the size of the innovation on a log scale.
+
+    tanh(r / c) saturates: at c = 5 m a 20 m innovation and a 2 km one both read 1.0, so a
+    network reading only tilde r cannot tell a fix 20 m off from one 2 km off, while the
+    update applies the raw r. This grows without bound but slowly (2 km at c = 5 m reads
+    6.0, 20 m reads 1.6), so FusionNet can learn to refuse a wild fix whatever its flags.
+    """
+    return jnp.log1p(jnp.abs(r) / c)
 
 
 def gated_update(x_pred: chex.Array, o: chex.Array, r: chex.Array) -> chex.Array:

@@ -295,7 +295,7 @@ def state_at_fix(
     # Index i with age[i] >= wanted >= age[i + 1].
     upper = jnp.sum(age[..., 1:] >= wanted[..., None], axis=-1)
     i = jnp.clip(upper, 0, age.shape[-1] - 2)
-    take = lambda a, j: jnp.take_along_axis(a, j[..., None], axis=-1)[..., 0]  # noqa: E731
+    take = lambda a, j: jnp.take_along_axis(a, j[..., None], axis=-1)[..., 0]
     span = take(age, i) - take(age, i + 1)
     frac = jnp.where(span > 0, (take(age, i) - wanted) / jnp.where(span > 0, span, 1.0), 0.0)
     older = jnp.take_along_axis(states, i[..., None, None], axis=-2)[..., 0, :]
@@ -315,6 +315,11 @@ def has_geometry(gnss: GnssEpochs) -> chex.Array:
     satellites (whatever std and solution type it reports); an unreported (NaN) DOP or
     satellite count does not count against it. ``[...]`` bool."""
     return ~(gnss.dop >= NO_GEOMETRY_DOP) & ~(gnss.num_satellites < MIN_FIX_SATELLITES)
+
+
+def usable(gnss: GnssEpochs) -> chex.Array:
+    """Epochs a filter updates with: a message whose flags do not deny its geometry."""
+    return gnss.available & has_geometry(gnss)
 
 
 def trim_epochs(drive: Drive, multiple: int) -> Drive:

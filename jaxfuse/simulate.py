@@ -9,7 +9,9 @@ Usage::
 returned object itself if it has no ``.data``, is the data config) or one of the scale
 names ``tiny``, ``default``, ``paper``. With ``--out`` the split is cached there (see
 :func:`jaxfuse.sim.datasets.load_or_generate`) and ``summary.json`` and ``drive.png`` are
-written beside it; without it the split is generated in chunks and only summarised.
+written beside it; without it the split is generated in chunks and only summarised. The
+summary breaks the GNSS statistics down per environment, solution type and receiver
+profile.
 """
 
 from __future__ import annotations
@@ -119,7 +121,8 @@ def main(argv: list[str] | None = None) -> int:
             for s in range(0, total, _CHUNK)
         )
     first: list[schema.Drive] = []
-    result = summary.summarize(_keep_first(chunks, first), cfg)
+    receivers = datasets.segment_receivers(cfg, args.split)
+    result = summary.summarize(_keep_first(chunks, first), cfg, receivers)
     elapsed = time.perf_counter() - start
     result["split"] = args.split
     result["generation_s"] = elapsed

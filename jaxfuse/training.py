@@ -41,8 +41,8 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
+from jaxfuse import augment, integrity, losses, nets, schema
 from jaxfuse import filter as jf
-from jaxfuse import integrity, losses, nets, schema
 
 STAGES = (("short", "train_short", "short_epochs"), ("long", "train_long", "long_epochs"))
 
@@ -97,11 +97,17 @@ def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None
     return jax.tree.map(jnp.mean, terms)
 
 
-def make_train_step(model, optimizer, loss_config, seed: int):
-    """``train_step(state, batch) -> (state, LossTerms)``, jitted; dropout on."""
+def make_train_step(model, optimizer, loss_config, seed: int,
+                    augment_config: ml_collections.ConfigDict | None = None):
+    """``train_step(state, batch) -> (state, LossTerms)``, jitted; dropout on, and the
+    receiver's reports randomised (:mod:`jaxfuse.augment`) unless ``augment_config`` is
+    None."""
 
     def train_step(state: TrainState, batch: schema.Drive):
         rng = jax.random.fold_in(jax.random.key(seed), state.step)
+        if augment_config is not None:
+            rng, augment_key = jax.random.split(rng)
+            batch = augment.augment_batch(batch, augment_key, augment_config)
 
         def loss_fn(params):
             terms = batch_loss(model, params, batch, loss_config, rng)
@@ -265,7 +271,7 @@ def _save(manager, step: int, state: TrainState, meta: dict, metrics=None):
     )
 
 
-def _restore_verified(manager, item_args, template, key: str, extract):
+def _restore_verified(manager, item_args, template, key: str, extract, set_aside: bool = True):
     """The newest checkpoint of ``manager`` that restores and whose digest matches.
 
     A damaged one (unreadable, or its contents differ from the digest saved with it) is
@@ -280,6 +286,7 @@ def _restore_verified(manager, item_args, template, key: str, extract):
       template: the tree to restore into (arrays or ``jax.ShapeDtypeStruct``).
       key: ``"state"`` or ``"params"``: which digest and structure of the meta to check.
       extract: restored state -> the tree they cover.
+      set_aside: move damaged checkpoints aside; False: raise on the first one (read-only).
 
     Returns:
       (step, restored state), or None if no checkpoint is good.
@@ -292,6 +299,8 @@ def _restore_verified(manager, item_args, template, key: str, extract):
         try:
             meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
         except Exception as error:  # any failure to read means the same: unusable
+            if not set_aside:
+                raise
             _set_aside(manager, step, error)
             continue
         if meta.get(f"{key}_structure", expected) != expected:
@@ -307,6 +316,8 @@ def _restore_verified(manager, item_args, template, key: str, extract):
                 raise ValueError("its contents differ from the digest saved with it")
             return step, state
         except Exception as error:
+            if not set_aside:
+                raise
             _set_aside(manager, step, error)
     return None
 
@@ -323,11 +334,63 @@ def _set_aside(manager, step: int, error: Exception) -> None:
           f"{str(error).splitlines()[0][:200]}); moved to {aside}, trying the previous one")
 
 
-def restore_params(checkpoint_dir: str | Path, config) -> tuple[nets.FusionModel, chex.ArrayTree]:
+def _plain(value):
+    """A config value as JSON would give it back (tuples as lists), for comparisons."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    return value
+
+
+def config_differences(saved: dict, given: dict, where: str = "config.model") -> list[str]:
+    """The keys whose values differ between two (nested) config dicts, as dotted names."""
+    out = []
+    for key in sorted(set(saved) | set(given)):
+        a, b = saved.get(key), given.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_differences(a, b, f"{where}.{key}")
+        elif _plain(a) != _plain(b):
+            out.append(f"{where}.{key} (checkpoint {_plain(a)!r}, given {_plain(b)!r})")
+    return out
+
+
+def checkpoint_model_config(checkpoint_dir: str | Path) -> ml_collections.ConfigDict | None:
+    """The model config saved with the newest readable checkpoint in ``checkpoint_dir``
+    (None if no checkpoint carries one). Reads only."""
+    with ocp.CheckpointManager(Path(checkpoint_dir).absolute()) as manager:
+        for step in sorted(manager.all_steps(), reverse=True):
+            try:
+                meta = manager.restore(
+                    step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
+            except (OSError, ValueError, KeyError):
+                continue
+            if "model_config" in meta:
+                return ml_collections.ConfigDict(meta["model_config"])
+    return None
+
+
+def restore_params(checkpoint_dir: str | Path, config=None,
+                   set_aside: bool = True) -> tuple[nets.FusionModel, chex.ArrayTree]:
     """The model and parameters of the latest good checkpoint in ``checkpoint_dir`` (a
-    ``WORKDIR/best`` or ``WORKDIR/checkpoints`` folder), for evaluation or streaming; a
-    damaged checkpoint is set aside and the previous one used (see :func:`train`)."""
-    model = nets.make_model(config.model)
+    ``WORKDIR/best`` or ``WORKDIR/checkpoints`` folder), for evaluation or streaming.
+
+    The model is built from the config saved with the checkpoint. ``config`` (a full
+    config) is only needed for a checkpoint that carries none; where both exist and its
+    ``model`` disagrees, the checkpoint is refused, naming the differing keys.
+    ``set_aside=False`` (evaluation) only reads: a damaged checkpoint raises instead of
+    being moved aside (see :func:`train`).
+    """
+    saved = checkpoint_model_config(checkpoint_dir)
+    if saved is not None and config is not None:
+        differing = config_differences(saved.to_dict(), config.model.to_dict())
+        if differing:
+            raise ValueError(f"{checkpoint_dir}: trained with another model config; "
+                             f"differing keys: {'; '.join(differing)}")
+    if saved is None and config is None:
+        raise ValueError(f"{checkpoint_dir}: the checkpoint carries no model config; pass "
+                         f"the config it was trained with")
+    model = nets.make_model(saved if saved is not None else config.model)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     abstract = jax.tree.map(
         lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device),
@@ -340,7 +403,7 @@ def restore_params(checkpoint_dir: str | Path, config) -> tuple[nets.FusionModel
     )
     with ocp.CheckpointManager(Path(checkpoint_dir).absolute()) as manager:
         found = _restore_verified(manager, item, {"params": abstract}, "params",
-                                  lambda s: s["params"])
+                                  lambda s: s["params"], set_aside=set_aside)
     if found is None:
         raise FileNotFoundError(f"checkpoint_dir: no usable checkpoint in {checkpoint_dir}")
     return model, found[1]["params"]
@@ -412,7 +475,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
             best.delete(step)
     state = replicate(state, mesh)
 
-    train_step = make_train_step(model, optimizer, config.loss, config.seed)
+    train_step = make_train_step(model, optimizer, config.loss, config.seed, config.augment)
     eval_loss = make_eval_loss(model, config.loss)
     validation = shard_batch(data.validation, mesh)
     writer = MetricsWriter(workdir)
@@ -442,7 +505,8 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
                             rel=f"{scalars['relative']:.3g}", val=f"{scalars['validity']:.3g}",
                             abs=f"{scalars['absolute']:.3g}", gain=f"{scalars['gain']:.3g}")
         if done % tc.checkpoint_every == 0 or done == total_steps:
-            meta = {"step": done, "stage": plan.stage, "epoch": plan.epoch}
+            meta = {"step": done, "stage": plan.stage, "epoch": plan.epoch,
+                    "model_config": _plain(config.model.to_dict())}
             _save(latest, done, state, meta)
             val = float(eval_loss(state.params, validation).total)
             _save(best, done, state, meta, metrics={"validation_loss": val})
@@ -460,16 +524,3 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
               f"segments, {stage_steps[1]} x {stage_epochs[1]} on 20 s) in "
               f"{elapsed:.0f} s this run.")
     return model, state
-
-
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path):
-    """``python train.py``: train (or resume), then evaluate on the test set and the trip
-    and print the comparison with the baselines; the report goes to ``WORKDIR/report``."""
-    from jaxfuse import evaluate
-
-    train(config, workdir)
-    workdir = Path(workdir).absolute()
-    model, params = restore_params(workdir / "best", config)
-    evaluate.evaluate_and_report(
-        config, model, params, workdir / "report", workdir / "baselines", workdir / "data_cache"
-    )

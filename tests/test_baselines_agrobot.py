@@ -104,3 +104,22 @@ def test_params_round_trip_and_method_declares_no_heading(params, tmp_path):
     assert not method.has_heading
     est = run_method(method, synthetic_drive(6, seed=7, batch=2))
     assert est.predicted.shape == (2, 6, 20, 4) and np.all(np.isfinite(est.updated))
+
+
+def test_damaged_weights_are_detected(params, tmp_path):
+    from jaxfuse import integrity
+
+    agrobot.save(params, tmp_path, {})
+    path = tmp_path / agrobot.PARAMS_FILE
+    data = path.read_bytes()
+    path.write_bytes(data[:-100])  # truncated
+    with pytest.raises(integrity.DamagedFileError, match=agrobot.PARAMS_FILE):
+        agrobot.load(tmp_path)
+    flipped = bytearray(data)
+    flipped[-10] ^= 0xFF
+    path.write_bytes(bytes(flipped))
+    with pytest.raises(integrity.DamagedFileError, match="digest"):
+        agrobot.load(tmp_path)
+    path.write_bytes(data.partition(b"\n")[2])  # an old file without its digest header
+    with pytest.raises(integrity.DamagedFileError, match="header"):
+        agrobot.load(tmp_path)

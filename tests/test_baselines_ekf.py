@@ -171,6 +171,7 @@ def test_gate_rejects_an_outlier_and_keeps_good_components():
     gnss = schema.GnssEpochs(
         z=z, std=jnp.full(4, 0.5), num_satellites=jnp.array(12.0), dop=jnp.array(1.0),
         solution_type=jnp.array(int(schema.SolutionType.SINGLE)), available=jnp.array(True),
+        latency=jnp.array(0.0),
     )
     x, _, accepted, _ = ekf.update(params, x_pred, cov, gnss)
     np.testing.assert_array_equal(accepted, [True, False, True, True])
@@ -189,6 +190,7 @@ def test_inflation_and_floor_follow_the_solution_type():
         gnss = schema.GnssEpochs(
             z=jnp.zeros(4), std=std, num_satellites=jnp.array(9.0), dop=jnp.array(1.0),
             solution_type=jnp.array(solution_type), available=jnp.array(True),
+            latency=jnp.array(0.0),
         )
         return ekf.measurement_variance(params, gnss)
 
@@ -234,22 +236,178 @@ def test_method_runs_batched_like_the_single_vehicle_run(jitted_run):
     np.testing.assert_allclose(est.predicted[1], out.predicted, atol=1e-5)
 
 
-def test_delayed_fix_innovation_uses_the_prediction_at_the_fix_time():
-    """A fix that lags by L steps is compared with the prediction L steps before the epoch
-    and its correction applied to the current state."""
+def test_latency_compensated_fix_is_compared_with_the_interpolated_earlier_state():
+    """A fix 0.085 s old (8.5 steps) is compared with the state interpolated between the
+    predictions then, and its correction applied to the current state; the paper's EKF
+    compares it with the current prediction."""
     drive = synthetic_drive(3, r=20, seed=2)
     cycles = _cycles(drive)
-    params = ekf.paper_params()
+    params = ekf.paper_params()._replace(compensate_latency=jnp.ones(()))
     carry = ekf.init_carry(params, jnp.asarray(drive.initial_state))
     one = jax.tree.map(lambda a: a[0], cycles)
-    one = one._replace(gnss=one.gnss._replace(available=jnp.array(True)))
     predicted, _ = ekf.predict(params, carry, one.frames)
-    lagged = predicted[20 - 1 - 8]
-    one = one._replace(gnss=one.gnss._replace(z=lagged))  # a perfect, 8-step-old fix
-    _, out = ekf.cycle(params, carry, one, delay_steps=8)
+    latency = 0.085
+    at_fix = 0.5 * (predicted[20 - 1 - 8] + predicted[20 - 1 - 9])  # dt = 0.01 s
+    gnss = one.gnss._replace(z=at_fix, available=jnp.array(True), latency=jnp.array(latency))
+    one = one._replace(gnss=gnss)  # a perfect fix, 8.5 steps old
+    _, out = ekf.cycle(params, carry, one)
     np.testing.assert_allclose(out.updated, predicted[-1], atol=1e-4)  # zero innovation
-    _, undelayed = ekf.cycle(params, carry, one)
-    assert np.abs(np.asarray(undelayed.updated - predicted[-1]))[:2].max() > 1e-3
+    _, paper = ekf.cycle(ekf.paper_params(), carry, one)
+    assert np.abs(np.asarray(paper.updated - predicted[-1]))[:2].max() > 1e-3
+    # The tuned EKF compensates; a latency of 0 gives the current prediction's innovation.
+    tuned = ekf.tuned_initial_params()
+    assert float(tuned.compensate_latency) == 1.0
+    assert float(ekf.paper_params().compensate_latency) == 0.0
+    _, zero = ekf.cycle(params, carry, one._replace(gnss=gnss._replace(latency=jnp.array(0.0))))
+    np.testing.assert_allclose(zero.updated, paper.updated, atol=1e-5)
+
+
+def _epoch(z, dop, sats=12.0, std=0.5):
+    return schema.GnssEpochs(
+        z=jnp.asarray(z, jnp.float32), std=jnp.full(4, std), num_satellites=jnp.array(sats),
+        dop=jnp.array(dop), solution_type=jnp.array(int(schema.SolutionType.RTK_FIXED)),
+        available=jnp.array(True), latency=jnp.array(0.0),
+    )
+
+
+@pytest.mark.parametrize(("dop", "sats"), [(99.99, 12.0), (1.0, 3.0)])
+def test_geometry_gate_rejects_fixes_flagged_as_not_measured(dop, sats):
+    """A fix whose own flags say there was no geometry (DOP 99.99, or 3 satellites) is no
+    measurement for the tuned EKF, whatever std it reports, and does not count towards a
+    reset; the paper's EKF takes it."""
+    x_pred = jnp.array([10.0, 20.0, 5.0, 0.1])
+    cov = jnp.diag(jnp.array([0.25, 0.25, 0.01, 1e-4]))
+    gnss = _epoch([10.3, 20.2, 5.05, 0.1], dop, sats, std=0.01)  # "RTK fixed, 1 cm"
+    tuned = ekf.tuned_initial_params()
+    x, cov_after, accepted, rejected = ekf.update(tuned, x_pred, cov, gnss,
+                                                  rejected=jnp.full(4, 100.0))
+    assert not accepted.any()
+    np.testing.assert_allclose(x, x_pred, atol=1e-6)
+    np.testing.assert_array_equal(rejected, 100.0)  # neither counted nor a reset
+    np.testing.assert_allclose(cov_after, cov, atol=1e-7)
+    x_paper, _, accepted_paper, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
+    assert accepted_paper.all() and float(x_paper[0]) > 10.2
+    # Unreported flags (NaN) do not count against a fix.
+    _, _, accepted_nan, _ = ekf.update(tuned, x_pred, cov, _epoch([10.3, 20.2, 5.05, 0.1],
+                                                                  np.nan, np.nan))
+    assert accepted_nan.all()
+
+
+def _tunnel_drive(num_cycles=200, start=15, end=140, stale_dop=99.99):
+    """A car accelerating from 8 to ~18 m/s and back on a straight road, 5 Hz fixes; in
+    the tunnel (epochs start..end) the receiver repeats its last fix (position, speed,
+    heading, "RTK fixed, 2 cm") with DOP ``stale_dop``, while the chassis keeps measuring.
+    The chassis' acceleration has a 0.2 m/s^2 bias (a grade), so the integrated speed
+    drifts by ~5 m/s over the 25 s tunnel."""
+    drive = synthetic_drive(num_cycles, r=20, seed=11)
+    t = np.arange(num_cycles * 20) * 0.01
+    speed = (8.0 + 10.0 * np.sin(np.pi * t / t[-1])).astype(np.float32)
+    accel = np.gradient(speed, 0.01).astype(np.float32)
+    x = np.cumsum(speed * 0.01)
+    truth = np.stack([x, np.zeros_like(x), speed, np.zeros_like(x)], -1).astype(np.float32)
+    imu = drive.frames.imu.copy()
+    imu[:, 5] = 0.0
+    chassis = drive.frames.chassis.copy()
+    chassis[:, 0] = speed
+    chassis[:, 1:5] = speed[:, None]
+    chassis[:, 7] = accel + 0.2
+    chassis[:, 9] = 0.0
+    epochs = truth[19::20].copy()
+    z = epochs + np.random.default_rng(0).normal(0, 1, epochs.shape) * [0.02, 0.02, 0.02, 1e-3]
+    dop = np.full(num_cycles, 1.0, np.float32)
+    z[start:end] = z[start - 1]
+    dop[start:end] = stale_dop
+    gnss = drive.gnss._replace(
+        z=z.astype(np.float32), std=np.tile(np.float32([0.02, 0.02, 0.05, 0.005]), (num_cycles, 1)),
+        dop=dop, available=np.ones(num_cycles, bool),
+        solution_type=np.full(num_cycles, int(schema.SolutionType.RTK_FIXED), np.int32),
+    )
+    return drive._replace(frames=drive.frames._replace(imu=imu, chassis=chassis), gnss=gnss,
+                          truth=truth, initial_state=np.float32([0.0, 0.0, 8.0, 0.0]))
+
+
+@pytest.mark.parametrize("stale_dop", [99.99, np.nan])
+def test_speed_holds_through_a_tunnel_of_stale_fixes(stale_dop):
+    """Through 25 s of stale fixes (flagged by DOP 99.99, or, from a logger reporting no
+    DOP, not flagged at all) the tuned EKF's speed follows the car, is never reset to the
+    stale fix's speed, and after the tunnel the speed agrees with GNSS again."""
+    drive = _tunnel_drive(stale_dop=stale_dop)
+    params = ekf.tuned_initial_params()
+    _, out = jax.jit(ekf.run)(params, ekf.init_carry(params, drive.initial_state),
+                              _cycles(drive))
+    truth_v = np.asarray(schema.epoch_truth(drive))[:, 2]
+    error = np.abs(np.asarray(out.updated[:, 2]) - truth_v)
+    stale_v = float(drive.gnss.z[14, 2])
+    assert np.abs(truth_v[120:140] - stale_v).min() > 5.0  # the stale speed is far off
+    assert error[15:140].max() < 1.5, error[15:140].max()
+    assert error[150:].max() < 0.3
+    # The paper's EKF takes the stale speed (the behaviour the tuned EKF avoids).
+    _, paper = jax.jit(ekf.run)(ekf.paper_params(),
+                                ekf.init_carry(ekf.paper_params(), drive.initial_state),
+                                _cycles(drive))
+    assert np.abs(np.asarray(paper.updated[130:140, 2]) - truth_v[130:140]).max() > 5.0
+
+
+def test_reset_does_not_take_a_speed_that_disagrees_with_the_chassis():
+    """After the timeout, a plausible-looking fix (DOP 1) is reset to only in the
+    components that pass the plausibility checks: its speed, 9 m/s off the chassis', not."""
+    params = ekf.tuned_initial_params()
+    x_pred = jnp.array([0.0, 0.0, 5.0, 0.1])
+    cov = jnp.diag(jnp.array([0.01, 0.01, 0.001, 1e-5]))
+    gnss = _epoch([30.0, 0.0, 14.0, 0.1], 1.0)
+    x, _, accepted, _ = ekf.update(params, x_pred, cov, gnss, rejected=jnp.full(4, 30.0),
+                                   speed_reference=jnp.array(5.2))
+    np.testing.assert_array_equal(accepted, [True, True, False, True])  # x: a reset
+    assert float(x[0]) > 29.0 and abs(float(x[2]) - 5.0) < 0.3
+
+
+def test_fallback_std_and_unknown_type_are_fitted_for_receivers_reporting_no_std():
+    """A mixture of a receiver reporting std and a logger reporting none (NaN std,
+    UNKNOWN type, no DOP or satellites, its own latency): the fallback std and the
+    UNKNOWN row get gradients and move towards the logger's real 2 m noise."""
+    def imperfect(drive):  # dead reckoning that drifts: a 4 % speed scale, a gyro bias
+        chassis, imu = drive.frames.chassis.copy(), drive.frames.imu.copy()
+        chassis[..., schema.CHASSIS_SPEED] *= 1.04
+        imu[..., schema.IMU_GZ] += 0.03
+        return drive._replace(frames=drive.frames._replace(chassis=chassis, imu=imu))
+
+    reporting = imperfect(synthetic_drive(100, seed=12, batch=4))
+    logger = imperfect(synthetic_drive(100, seed=13, batch=4))
+    rng = np.random.default_rng(3)
+    truth = np.asarray(schema.epoch_truth(logger))
+    z = truth + rng.normal(0, 1, truth.shape) * np.float32([2.0, 2.0, 0.1, 0.02])
+    nan = np.full(logger.gnss.available.shape, np.nan, np.float32)
+    logger = logger._replace(gnss=logger.gnss._replace(
+        z=z.astype(np.float32), std=np.full(z.shape, np.nan, np.float32), dop=nan,
+        num_satellites=nan, latency=np.full(nan.shape, 0.1, np.float32),
+        solution_type=np.full(nan.shape, int(schema.SolutionType.UNKNOWN), np.int32)))
+    mixed = schema.stack_drives([jax.tree.map(lambda a, i=i: a[i], d)
+                                 for d in (reporting, logger) for i in range(4)])
+    loss = fit_ekf.make_loss(default.get_loss_config(), gate_softness=1.0)
+    start = ekf.tuned_initial_params()._replace(log_fallback_std=jnp.log(jnp.full(4, 20.0)))
+    grads = jax.jit(jax.grad(loss))(start, mixed)
+    assert np.all(np.abs(grads.log_fallback_std[:2]) > 0)
+    assert np.all(np.abs(grads.log_inflation[0, :2]) > 0)  # row 0: UNKNOWN
+    settings = fit_ekf.FitSettings(steps=30, batch_size=8, learning_rate=0.1)
+    fitted, _ = fit_ekf.fit([mixed], default.get_loss_config(), settings, initial=start,
+                            log_every=10)
+    sigma = np.sqrt(ekf.measurement_variance(fitted, jax.tree.map(lambda a: a[5, 0],
+                                                                  mixed.gnss)))
+    assert 0.5 < sigma[0] < 12.0, sigma  # from 20 m towards the logger's 2 m
+
+
+def test_truncated_or_changed_params_file_is_detected(tmp_path):
+    from jaxfuse import integrity
+
+    path = tmp_path / "ekf.json"
+    ekf.save_params(ekf.tuned_initial_params(), path)
+    text = path.read_bytes()
+    path.write_bytes(text[: len(text) // 2])
+    with pytest.raises(integrity.DamagedFileError, match=r"ekf\.json"):
+        ekf.load_params(path)
+    path.write_bytes(text.replace(b"-1.6094", b"-1.5094", 1))  # one value changed
+    with pytest.raises(integrity.DamagedFileError, match="digest"):
+        ekf.load_params(path)
 
 
 @pytest.mark.parametrize(("dop", "recovers"), [(1.2, True), (99.99, False)])

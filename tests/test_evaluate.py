@@ -48,12 +48,25 @@ def main_job(tmp_path_factory):
     return workdir, result.stdout
 
 
+def test_per_receiver_table_marks_the_held_out_profile():
+    per = {"rtk": {"gnss": _metrics(1.0, 0.1)}, "new": {"gnss": _metrics(2.0, None)}}
+    table = evaluate.format_groups(per, "test: per receiver", held_out="new")
+    assert "new (zero-shot)" in table and "rtk |" in table
+    assert "| GNSS | 1.000 / 0.100 / 0.100 | 2.000 / 0.100 / — |" in table
+
+
 def test_main_job_trains_evaluates_and_writes_the_report(main_job):
     workdir, stdout = main_job
     report = workdir / "report"
     assert "Table II" in stdout and "Ours @ 5 Hz" in stdout
     data = json.loads((report / "metrics.json").read_text())
-    assert set(data) == {"test", "trip"}
+    assert set(data) == {"test", "trip", "test_by_receiver", "held_out_receiver"}
+    by_receiver = data.pop("test_by_receiver")
+    held_out = data.pop("held_out_receiver")
+    assert held_out in by_receiver  # the zero-shot profile is tested
+    for profile in by_receiver.values():
+        assert set(profile) == set(evaluate.METHOD_LABELS)
+    assert "zero-shot" in (report / "table.md").read_text()
     for split in data.values():
         assert set(split) == set(evaluate.METHOD_LABELS)
         assert split["agrobot"]["heading_rmse_rad"] is None
@@ -76,7 +89,7 @@ def test_comma2k19_report_from_the_trained_checkpoint(main_job, tmp_path):
     out = tmp_path / "comma"
     result = subprocess.run(
         [sys.executable, "-m", "jaxfuse.evaluate", f"--checkpoint={workdir / 'best'}",
-         "--config=configs/tiny.py", f"--comma2k19={segment}", f"--out={out}"],
+         f"--comma2k19={segment}", f"--out={out}"],  # the model config from the checkpoint
         cwd=REPO, capture_output=True, text=True, timeout=900,
     )
     assert result.returncode == 0, result.stderr[-3000:]

@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import synthetic_drive, tiny_model_config
+from conftest import synthetic_drive
 from jaxfuse import filter as jf
-from jaxfuse import nets, physics, schema
+from jaxfuse import physics, schema
 
 
 def _run(model, params, drive, jit=True):
@@ -228,17 +228,39 @@ def test_bad_inputs_are_refused_naming_the_field(model, params, drive, case):
         jf.run(model, params, carry, corrupt(schema.drive_cycles(drive)))
 
 
-def test_delayed_fix_is_compared_with_the_prediction_at_its_time(drive):
-    """With a fix latency of L steps the innovation is z - X_pred[R - 1 - L] and corrects
-    the current prediction (zero networks: gain 0.5)."""
-    config = tiny_model_config()
-    config.gnss_delay_steps = 8
-    model = nets.make_model(config)
-    params = jax.tree.map(jnp.zeros_like, jf.init_params(model, jax.random.key(0)))
-    _, out = _run(model, params, drive)
-    n = int(np.flatnonzero(drive.gnss.available)[0])
-    r = physics.innovation(drive.gnss.z[n], out.predicted[n, 20 - 1 - 8])
+@pytest.mark.parametrize("latency", [0.08, 0.085, 0.25])
+def test_delayed_fix_is_compared_with_the_prediction_at_its_time(model, zero_params, drive,
+                                                                  latency):
+    """A fix ``latency`` s old is compared with the prediction at that time (interpolated
+    between steps; clipped to the cycle's start) and corrects the current prediction
+    (zero networks: gain 0.5). The latency is data: one model serves every receiver."""
+    n = int(np.flatnonzero(drive.gnss.available)[1])
+    late = drive._replace(gnss=drive.gnss._replace(
+        latency=np.full(drive.gnss.latency.shape, latency, np.float32)))
+    _, out = _run(model, zero_params, late)
+    steps = latency / 0.01
+    start = out.updated[n - 1]
+    states = np.concatenate([np.asarray(start)[None], np.asarray(out.predicted[n])])
+    k = min(steps, 20.0)
+    lo = int(np.floor(k))
+    frac = k - lo
+    at_fix = (1 - frac) * states[20 - lo] + frac * states[max(20 - lo - 1, 0)]
+    r = physics.innovation(drive.gnss.z[n], jnp.asarray(at_fix))
     expected = physics.gated_update(out.predicted[n, -1], jnp.zeros(4), r)
-    np.testing.assert_allclose(out.updated[n], expected, atol=1e-4)
-    with pytest.raises(ValueError, match="delay_steps"):
-        schema.state_at_fix(out.predicted[0], 20)
+    np.testing.assert_allclose(out.updated[n], expected, atol=1e-3)
+
+
+def test_fixes_without_geometry_are_skipped(model, params, drive):
+    """A fix flagged DOP 99.99 or with fewer than 4 satellites (a receiver's stale or
+    dead-reckoned fix in a tunnel) gets no gain, whatever std and type it claims."""
+    gnss = drive.gnss
+    dop = np.asarray(gnss.dop).copy()
+    sats = np.asarray(gnss.num_satellites).copy()
+    dop[2:4] = 99.99
+    sats[5] = 3.0
+    flagged = drive._replace(gnss=gnss._replace(dop=dop, num_satellites=sats))
+    _, out = _run(model, params, flagged)
+    assert np.all(np.asarray(out.gain)[[2, 3, 5]] == 0.0)
+    _, silent = _run(model, params, flagged._replace(gnss=flagged.gnss._replace(
+        available=np.asarray(gnss.available) & ~np.isin(np.arange(10), [2, 3, 5]))))
+    np.testing.assert_allclose(out.updated, silent.updated, atol=1e-5)

@@ -91,6 +91,13 @@ def test_fix_latency_is_estimated_and_compensated(native, uncompensated):
     assert uncompensated.info.latency == 0.0
 
 
+def test_fixes_are_at_their_measurement_times_so_the_drive_latency_is_zero(native):
+    drive, info = native
+    assert drive.gnss.latency.dtype == np.float32
+    np.testing.assert_array_equal(drive.gnss.latency, 0.0)
+    assert info.latency > 0.05  # what was removed is in the info
+
+
 def test_explicit_latency_is_used(segment):
     drive, info = read_comma2k19_segment(segment, latency=0.08)
     assert info.latency == 0.08 and not info.latency_estimated

@@ -1,18 +1,21 @@
 """The open log format: exact round trip, resampling of asynchronous logs, validation."""
 
 import json
+import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from conftest import synthetic_drive
 from jaxfuse import schema
-from jaxfuse.io.logformat import GNSS_COLUMNS, read_drive, write_drive
+from jaxfuse.io.logformat import GNSS_COLUMNS, read_drive, read_log, write_drive
 
 NUM_EPOCHS, R = 6, 10
 
 
-def _drive(seed: int = 0) -> schema.Drive:
+def _drive(seed: int = 0, latency=0.05) -> schema.Drive:
     """A small synthetic drive with every kind of absent value the schema allows."""
     rng = np.random.default_rng(seed)
     t, n = NUM_EPOCHS * R, NUM_EPOCHS
@@ -36,6 +39,7 @@ def _drive(seed: int = 0) -> schema.Drive:
         dop=np.where(np.arange(n) == 2, np.nan, rng.uniform(0.5, 3, n)).astype(f32),
         solution_type=rng.integers(-1, 5, n).astype(np.int32),
         available=np.arange(n) != 3,
+        latency=np.broadcast_to(np.asarray(latency, f32), (n,)).copy(),
     )
     truth = np.column_stack(
         [rng.normal(0, 50, (t, 2)), rng.uniform(0, 20, t), rng.uniform(-np.pi, np.pi, t)]
@@ -75,12 +79,15 @@ def _write_csv(path: Path, columns, rows):
     )
 
 
-def _asynchronous_log(folder: Path) -> None:
-    """Streams at their own rates and offsets, linear in time so interpolation is exact."""
+def _asynchronous_log(
+    folder: Path, fix_delay: float = 0.0, imu_interval: float = 0.0096, **meta_keys
+) -> None:
+    """Streams at their own rates and offsets, linear in time so interpolation is exact;
+    the fixes describe the car ``fix_delay`` s before their stamps."""
     folder.mkdir(parents=True, exist_ok=True)
-    meta = {"format": "jaxfuse-log", "version": 1, "origin": None}
+    meta = {"format": "jaxfuse-log", "version": 1, "origin": None, **meta_keys}
     (folder / "meta.json").write_text(json.dumps(meta))
-    t_imu = np.arange(-0.497, 3.0, 0.0096)  # ~104 Hz
+    t_imu = np.arange(-0.497, 3.0, imu_interval)  # ~104 Hz
     imu = np.column_stack([t_imu, 0.1 * t_imu, 0 * t_imu, 9.8 + 0 * t_imu] + [0.01 * t_imu] * 3)
     _write_csv(folder / "imu.csv", ("t", *schema.IMU_CHANNELS), imu)
     t_can = np.arange(-0.499, 3.0, 0.0113)
@@ -97,8 +104,8 @@ def _asynchronous_log(folder: Path) -> None:
         np.column_stack(
             [
                 t_fix,
-                2 * t_fix,
-                -t_fix,
+                2 * (t_fix - fix_delay),
+                -(t_fix - fix_delay),
                 5 + t_fix,
                 0 * t_fix,
                 nan,
@@ -120,7 +127,7 @@ def _asynchronous_log(folder: Path) -> None:
 
 
 def test_asynchronous_log_is_resampled_onto_the_grid(tmp_path):
-    _asynchronous_log(tmp_path)
+    _asynchronous_log(tmp_path, gnss_latency_s=0.0)
     with pytest.warns(schema.InputWarning, match="yaw_rate absent; derived"):
         drive = read_drive(tmp_path)  # the log has no yaw_rate channel
     assert schema.predictions_per_update(drive) == 20  # 5 Hz GNSS on a 100 Hz grid
@@ -199,7 +206,10 @@ def _drop_column(folder: Path, name: str, column: str) -> None:
             r"gnss.csv: column solution_type: expected one of",
         ),
         (lambda f: _edit(f, "gnss.csv", "dop", 1, "-1"), r"gnss.csv: column dop: expected >= 0"),
-        (lambda f: _edit(f, "chassis.csv", "t", 2, "abc"), r"chassis.csv: not a table of numbers"),
+        (
+            lambda f: _edit(f, "chassis.csv", "t", 2, "abc"),
+            r"chassis.csv: column t: expected a number.*'abc' at data row 2",
+        ),
         (
             lambda f: (f / "meta.json").write_text('{"format": "jaxfuse-log", "version": 9}'),
             r"meta.json: expected format 'jaxfuse-log' version 1",
@@ -241,12 +251,47 @@ def test_nan_imu_samples_are_interpolated_and_counted(tmp_path):
     np.testing.assert_array_equal(np.delete(gz, [3, 4]), np.delete(drive.frames.imu[:, 5], [3, 4]))
 
 
-def test_an_available_fix_without_position_becomes_a_missing_epoch(tmp_path):
+@pytest.mark.parametrize(("column", "row"), [("x", 1), ("y", 5)])
+def test_an_available_fix_without_position_becomes_a_missing_epoch(tmp_path, column, row):
     write_drive(_drive(), tmp_path)
-    _edit(tmp_path, "gnss.csv", "x", 1, "nan")
-    with pytest.warns(schema.InputWarning, match="treated as missing epochs"):
+    _edit(tmp_path, "gnss.csv", column, row, "nan")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         back = read_drive(tmp_path)
-    assert not back.gnss.available[0] and back.gnss.available[1]
+    messages = [str(w.message) for w in caught if issubclass(w.category, schema.InputWarning)]
+    # One warning, from the reader, naming the file, the column and the data row (the
+    # schema's own check, which names only an epoch index, has nothing left to repair).
+    assert len(messages) == 1, messages
+    assert "gnss.csv: 1 available fix(es) have no position" in messages[0]
+    assert f"column {column} is nan at data row {row}" in messages[0]
+    assert "treated as missing epochs" in messages[0]
+    assert not back.gnss.available[row - 1]
+    assert back.gnss.available.sum() == _drive().gnss.available.sum() - 1
+
+
+@pytest.mark.parametrize("cell", ["", "nan"])
+def test_an_unreported_solution_type_is_unknown(tmp_path, cell):
+    write_drive(_drive(), tmp_path)
+    _edit(tmp_path, "gnss.csv", "solution_type", 2, cell)
+    _edit(tmp_path, "gnss.csv", "environment", 4, cell)
+    back = read_drive(tmp_path)
+    assert back.gnss.solution_type[1] == schema.SolutionType.UNKNOWN
+    assert back.environment[3] == schema.Environment.UNKNOWN
+    expected = _drive()
+    np.testing.assert_array_equal(np.delete(back.gnss.solution_type, 1),
+                                  np.delete(expected.gnss.solution_type, 1))
+
+
+def test_empty_cells_are_missing_and_text_columns_are_ignored(tmp_path):
+    drive = _drive()
+    write_drive(drive, tmp_path)
+    _edit(tmp_path, "gnss.csv", "dop", 1, "")
+    lines = (tmp_path / "imu.csv").read_text().splitlines()
+    lines = [lines[0] + ",note"] + [line + ",some text" for line in lines[1:]]
+    (tmp_path / "imu.csv").write_text("\n".join(lines) + "\n")
+    back = read_drive(tmp_path)
+    assert np.isnan(back.gnss.dop[0])
+    np.testing.assert_array_equal(back.frames.imu, drive.frames.imu)
 
 
 def test_absent_chassis_channels_are_derived_and_a_missing_speed_refused(tmp_path):
@@ -288,3 +333,216 @@ def test_truth_is_optional(tmp_path):
     back = read_drive(tmp_path)
     assert np.all(np.isnan(back.truth)) and np.all(np.isnan(back.initial_state))
     np.testing.assert_array_equal(back.frames.imu, drive.frames.imu)
+    # A drive without truth is written without truth.csv, and reads back.
+    write_drive(back, tmp_path / "again")
+    assert not (tmp_path / "again" / "truth.csv").exists()
+    again = read_drive(tmp_path / "again")
+    for a, b in zip(_arrays(back), _arrays(again), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+# --- Fix latency -------------------------------------------------------------------------
+
+
+def test_latency_from_meta_is_on_every_epoch(tmp_path):
+    _asynchronous_log(tmp_path, fix_delay=0.08, gnss_latency_s=0.08)
+    with pytest.warns(schema.InputWarning, match="yaw_rate absent"):
+        drive, info = read_log(tmp_path)
+    assert info.latency_source == "meta" and info.gnss_latency_s == 0.08
+    assert info.meta.gnss_latency_s == 0.08
+    assert drive.gnss.latency.dtype == np.float32
+    np.testing.assert_array_equal(drive.gnss.latency, np.float32(0.08))
+    # The fixes stay at their stamps: the filters compensate the latency.
+    epoch_t = info.epoch_times[drive.gnss.available]
+    np.testing.assert_allclose(drive.gnss.z[drive.gnss.available, 0], 2 * (epoch_t - 0.08),
+                               atol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore:.*yaw_rate absent")
+@pytest.mark.parametrize(
+    ("delay", "expected", "note"),
+    [(0.12, 0.12, r"0\.120 s, used"), (-0.05, 0.0, r"0\.000 s, clipped from -0\.050 s")],
+)
+def test_latency_is_estimated_from_the_truth_with_a_warning(tmp_path, delay, expected, note):
+    _asynchronous_log(tmp_path, fix_delay=delay)
+    with pytest.warns(schema.InputWarning, match=r"gnss.csv: fix latency estimated from "
+                                                 r"truth.csv as " + note):
+        drive, info = read_log(tmp_path)
+    assert info.latency_source == "estimated"
+    assert info.gnss_latency_s == pytest.approx(expected, abs=1e-6)
+    np.testing.assert_allclose(drive.gnss.latency, expected, atol=1e-6)
+
+
+@pytest.mark.filterwarnings("ignore:.*yaw_rate absent")
+def test_latency_without_meta_or_truth_is_zero_with_a_warning(tmp_path):
+    _asynchronous_log(tmp_path, fix_delay=0.1)
+    (tmp_path / "truth.csv").unlink()
+    with pytest.warns(schema.InputWarning, match=r"gnss.csv: fix latency unknown .*no truth"
+                                                 r".*taken as 0 s"):
+        drive, info = read_log(tmp_path)
+    assert info.latency_source == "unknown" and info.gnss_latency_s == 0.0
+    np.testing.assert_array_equal(drive.gnss.latency, 0.0)
+
+
+def test_per_epoch_latency_is_a_column_and_reads_back(tmp_path):
+    drive = _drive(latency=np.linspace(0.0, 0.25, NUM_EPOCHS))
+    write_drive(drive, tmp_path)
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    assert meta["gnss_latency_s"] is None
+    assert "latency" in (tmp_path / "gnss.csv").read_text().splitlines()[0].split(",")
+    back, info = read_log(tmp_path)
+    assert info.latency_source == "column" and np.isnan(info.gnss_latency_s)
+    for a, b in zip(_arrays(drive), _arrays(back), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # A constant latency goes into meta.json instead.
+    write_drive(_drive(latency=0.05), tmp_path)
+    assert json.loads((tmp_path / "meta.json").read_text())["gnss_latency_s"] == float(
+        np.float32(0.05))
+    assert "latency" not in (tmp_path / "gnss.csv").read_text().splitlines()[0].split(",")
+
+
+def test_bad_latencies_are_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"drive.gnss.latency: expected a fix age"):
+        write_drive(_drive(latency=np.array([0.1, np.nan, 0, 0, 0, 0])), tmp_path)
+    _asynchronous_log(tmp_path, gnss_latency_s=80)
+    with pytest.raises(ValueError, match=r"meta.json: gnss_latency_s: expected a fix age in "
+                                         r"\[0, 1\] s or null, got 80 \(milliseconds"):
+        read_drive(tmp_path)
+    write_drive(_drive(latency=np.linspace(0.0, 0.25, NUM_EPOCHS)), tmp_path)
+    _edit(tmp_path, "gnss.csv", "latency", 2, "120")
+    with pytest.raises(ValueError, match=r"gnss.csv: column latency: expected a fix age .*"
+                                         r"got 120.0 at data row 2"):
+        read_drive(tmp_path)
+    _edit(tmp_path, "gnss.csv", "latency", 2, "0.1")
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    (tmp_path / "meta.json").write_text(json.dumps({**meta, "gnss_latency_s": 0.1}))
+    with pytest.raises(ValueError, match=r"column latency: .*also gives gnss_latency_s"):
+        read_drive(tmp_path)
+
+
+# --- Parquet -----------------------------------------------------------------------------
+
+
+def test_parquet_log_reads_back_equal_to_its_csv_twin(tmp_path):
+    pytest.importorskip(
+        "pyarrow.parquet",
+        reason='pyarrow is not installed: pip install -e ".[parquet]" (the test extra has it)',
+    )
+    drive = _drive(latency=np.linspace(0.0, 0.25, NUM_EPOCHS))
+    origin = {"lat_deg": 37.7, "lon_deg": -122.5, "alt_m": 30.0}
+    write_drive(drive, tmp_path / "csv", origin=origin, t_initial=46408.5475)
+    write_drive(drive, tmp_path / "parquet", origin=origin, t_initial=46408.5475,
+                file_format="parquet")
+    names = sorted(f.name for f in (tmp_path / "parquet").iterdir())
+    assert names == ["chassis.parquet", "gnss.parquet", "imu.parquet", "meta.json",
+                     "truth.parquet"]
+    from_csv, from_parquet = read_log(tmp_path / "csv"), read_log(tmp_path / "parquet")
+    for a, b, c in zip(_arrays(drive), _arrays(from_csv.drive), _arrays(from_parquet.drive),
+                       strict=True):
+        assert a.dtype == b.dtype == c.dtype
+        np.testing.assert_array_equal(b, a)
+        np.testing.assert_array_equal(c, b)
+    np.testing.assert_array_equal(from_parquet.info.step_times, from_csv.info.step_times)
+    assert from_parquet.info.files["imu"].name == "imu.parquet"
+    # Writing CSV over it replaces the Parquet tables; a log with both is refused.
+    write_drive(drive, tmp_path / "parquet")
+    assert not list((tmp_path / "parquet").glob("*.parquet"))
+    write_drive(drive, tmp_path / "both", file_format="parquet")
+    write_drive(drive, tmp_path / "csv2")
+    (tmp_path / "both" / "imu.csv").write_bytes((tmp_path / "csv2" / "imu.csv").read_bytes())
+    with pytest.raises(ValueError, match=r"imu.csv and .*imu.parquet: both exist"):
+        read_drive(tmp_path / "both")
+
+
+def test_parquet_nulls_and_bad_types(tmp_path):
+    pa = pytest.importorskip("pyarrow", reason='pyarrow is not installed: pip install -e '
+                                               '".[parquet]"')
+    pq = pytest.importorskip("pyarrow.parquet")
+    write_drive(_drive(), tmp_path, file_format="parquet")
+    table = pq.read_table(tmp_path / "gnss.parquet")
+    column = table.column("solution_type").to_pylist()
+    column[2] = None
+    table = table.set_column(table.column_names.index("solution_type"), "solution_type",
+                             pa.array(column, pa.int32()))
+    pq.write_table(table, tmp_path / "gnss.parquet")
+    assert read_drive(tmp_path).gnss.solution_type[2] == schema.SolutionType.UNKNOWN
+    table = table.set_column(table.column_names.index("dop"), "dop",
+                             pa.array(["a"] * table.num_rows))
+    pq.write_table(table, tmp_path / "gnss.parquet")
+    with pytest.raises(ValueError, match=r"gnss.parquet: column dop: expected numbers"):
+        read_drive(tmp_path)
+
+
+def test_parquet_without_pyarrow_says_how_to_install_it(tmp_path, monkeypatch):
+    write_drive(_drive(), tmp_path)
+    (tmp_path / "imu.csv").unlink()
+    (tmp_path / "imu.parquet").write_bytes(b"PAR1")
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    monkeypatch.setitem(sys.modules, "pyarrow.parquet", None)
+    with pytest.raises(ImportError, match=r"imu.parquet: reading Parquet needs pyarrow.*"
+                                          r"pip install -e \"\.\[parquet\]\""):
+        read_drive(tmp_path)
+    with pytest.raises(ImportError, match=r"writing Parquet needs pyarrow"):
+        write_drive(_drive(), tmp_path / "out", file_format="parquet")
+
+
+# --- Rates and units ---------------------------------------------------------------------
+
+
+@pytest.mark.filterwarnings("ignore:.*yaw_rate absent")
+@pytest.mark.parametrize("interval", [0.2, 0.03])
+def test_an_imu_far_below_the_grid_rate_is_refused(tmp_path, interval):
+    _asynchronous_log(tmp_path, imu_interval=interval, gnss_latency_s=0.0)
+    rate = f"{1 / interval:.3g}"
+    with pytest.raises(ValueError, match=rf"imu.csv: column t: expected samples at 45 Hz or "
+                                         rf"more .* got {rate} Hz"):
+        read_drive(tmp_path)
+
+
+def test_a_chassis_far_below_the_grid_rate_is_refused(tmp_path):
+    drive = synthetic_drive(num_cycles=20, r=20)
+    write_drive(drive, tmp_path)
+    lines = (tmp_path / "chassis.csv").read_text().splitlines()
+    (tmp_path / "chassis.csv").write_text("\n".join(lines[:1] + lines[1::10]) + "\n")  # 10 Hz
+    with pytest.raises(ValueError, match=r"chassis.csv: column t: .* got 10 Hz"):
+        read_drive(tmp_path)
+
+
+def _with_chassis(drive: schema.Drive, scale_speed: float = 1.0, scale_wheels: float = 1.0):
+    chassis = np.array(drive.frames.chassis)
+    chassis[:, schema.CHASSIS_SPEED] *= scale_speed
+    chassis[:, schema.CHASSIS_WHEELS] *= scale_wheels
+    return drive._replace(frames=drive.frames._replace(chassis=chassis))
+
+
+@pytest.mark.parametrize(
+    ("scale_speed", "scale_wheels", "without", "message"),
+    [
+        (3.6, 1.0, (), r"column speed: expected m/s, got 3.6\d times the GNSS speed"),
+        (3.6, 3.6, (), r"column speed: .* times the GNSS speed"),
+        (3.6, 3.6, ("gnss_v",), r"column speed: .* times the truth speed"),
+        (3.6, 1.0, ("gnss_v", "truth"), r"column speed: .* times the wheel speeds"),
+        (1.0, 3.6, ("gnss_v", "truth"), r"column wheel_fl: .* times the chassis speed"),
+        (1.0, 3.6, (), r"column wheel_fl: .* times the GNSS speed"),
+    ],
+    ids=["vs-gnss", "all-kmh", "vs-truth", "vs-wheels", "wheels-kmh", "wheels-vs-gnss"],
+)
+def test_a_speed_in_kmh_below_100_is_detected(tmp_path, scale_speed, scale_wheels, without,
+                                              message):
+    drive = synthetic_drive(num_cycles=30, r=20)  # 8 +- 2 m/s: 29 km/h passes the range check
+    write_drive(_with_chassis(drive, scale_speed, scale_wheels), tmp_path)
+    if "gnss_v" in without:
+        rows = len((tmp_path / "gnss.csv").read_text().splitlines())
+        for row in range(1, rows):
+            _edit(tmp_path, "gnss.csv", "v", row, "nan")
+    if "truth" in without:
+        (tmp_path / "truth.csv").unlink()
+    with pytest.raises(ValueError, match=r"chassis.csv: " + message + r".*km/h"):
+        read_drive(tmp_path)
+
+
+def test_speeds_in_m_s_pass_the_unit_check(tmp_path):
+    drive = synthetic_drive(num_cycles=30, r=20)
+    write_drive(drive, tmp_path)
+    back = read_drive(tmp_path)
+    np.testing.assert_array_equal(back.frames.chassis, drive.frames.chassis)

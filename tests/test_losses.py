@@ -62,10 +62,11 @@ def test_total_loss_is_zero_for_a_perfect_filter_and_sums_terms():
     gnss = schema.GnssEpochs(
         z=truth[r - 1 :: r],
         std=jnp.ones((n, 4)),
-        num_satellites=jnp.ones(n),
+        num_satellites=jnp.full(n, 12.0),
         dop=jnp.ones(n),
         solution_type=jnp.ones(n, jnp.int32),
         available=jnp.array([True, True, False]),
+        latency=jnp.zeros(n),
     )
     frames = schema.SensorFrames(jnp.zeros((n * r, 6)), jnp.zeros((n * r, 10)), jnp.ones(n * r))
     drive = schema.Drive(frames, gnss, truth, jnp.zeros(4) - 0.01, jnp.zeros(n, jnp.int32))

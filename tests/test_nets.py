@@ -22,7 +22,8 @@ def test_parameter_shapes_follow_the_paper_structure(model, params):
     # The encoder's one dense layer, as its window block and the rest; then the decoder.
     window_in = fusion["window_block"]["kernel"].shape[0]
     step_in = fusion["step_block"]["kernel"].shape[0]
-    assert window_in + step_in == model.measurement_lstm + 20 * model.motion_feature_dim + 4
+    # [R_n, window, tilde r_n, log(1 + |r| / c)]
+    assert window_in + step_in == model.measurement_lstm + 20 * model.motion_feature_dim + 8
     assert "bias" not in fusion["window_block"]
     assert len(fusion["decoder_mlp"]) == 2 and "cell" in fusion
     assert fusion["output"]["kernel"].shape[-1] == 4  # o
@@ -34,7 +35,7 @@ def test_split_encoder_equals_one_dense_layer_over_the_concatenation(model, para
     rng = np.random.default_rng(0)
     feature = rng.normal(size=model.measurement_lstm).astype(np.float32)
     window = rng.normal(size=(20, model.motion_feature_dim)).astype(np.float32)
-    r = rng.normal(size=4).astype(np.float32)
+    r = rng.normal(size=8).astype(np.float32)  # the innovation features
     kernel = np.concatenate([fusion["step_block"]["kernel"][: model.measurement_lstm],
                              fusion["window_block"]["kernel"],
                              fusion["step_block"]["kernel"][model.measurement_lstm :]])
@@ -56,7 +57,7 @@ def test_untrained_model_is_dead_reckoning_with_configured_gain(model):
     window = model.apply(params, jnp.ones((20, model.motion_feature_dim)),
                          method="project_window")
     _, o = model.apply(
-        params, carry, jnp.ones(model.measurement_lstm), window, jnp.ones(4), method="fuse"
+        params, carry, jnp.ones(model.measurement_lstm), window, jnp.ones(8), method="fuse"
     )
     np.testing.assert_allclose(o, model.gain_logit_init)
 
@@ -78,6 +79,7 @@ def test_gnss_quality_inputs_flag_absent_fields():
         dop=jnp.array(2.5),
         solution_type=jnp.array(int(schema.SolutionType.UNKNOWN)),
         available=jnp.array(True),
+        latency=jnp.array(0.0),
     )
     x = nets.gnss_quality_inputs(gnss)
     assert np.isfinite(x).all()
@@ -109,5 +111,5 @@ def test_parameter_counts_at_paper_sizes():
     assert counts["classifier"] == (64 * 64 + 64) + (64 * 3 + 3)
     assert sum(counts.values()) == sum(x.size for x in jax.tree.leaves(model.init(
         jax.random.key(0), jnp.zeros(6), jnp.zeros(10), jax.tree.map(
-            jnp.asarray, schema.GnssEpochs(np.zeros(4), np.ones(4), 0.0, 1.0, 0, True))
+            jnp.asarray, schema.GnssEpochs(np.zeros(4), np.ones(4), 0.0, 1.0, 0, True, 0.0))
     )))

@@ -46,6 +46,9 @@ def garbage_epochs(draw):
         "dop": np.array(lists(st.sampled_from([0.0, np.nan, np.inf, 1.0, 1e4]))),
         "solution_type": np.array(lists(st.integers(-5, 12)), np.int32),
         "available": np.array(lists(st.booleans())),
+        # Inside jit a latency is clipped to the cycle; NaN reads as 0 (validation refuses
+        # both before the filter).
+        "latency": np.array(lists(st.sampled_from([0.0, 0.05, 0.2, 5.0, np.nan]))),
     }
 
 
@@ -65,6 +68,7 @@ def _with_epochs(drive, epochs):
         dop=epochs["dop"].astype(np.float32),
         solution_type=epochs["solution_type"],
         available=epochs["available"],
+        latency=epochs["latency"].astype(np.float32),
     )
     return drive._replace(gnss=gnss), z
 
@@ -75,7 +79,7 @@ def methods(model, params):
     chosen = {
         "learned": evaluate.learned_method(model, params),
         "ekf_paper": ekf.paper_method(),
-        "ekf_tuned": ekf.tuned_method(ekf.tuned_initial_params(), delay_steps=8),
+        "ekf_tuned": ekf.tuned_method(ekf.tuned_initial_params()),
     }
 
     def runner(method):
@@ -119,16 +123,18 @@ def test_garbage_fixes_keep_the_state_finite_and_bounded(name, methods, clean, e
 
 
 def test_a_whole_drive_of_garbage_keeps_the_learned_state_finite(methods, clean):
-    """Every epoch thousands of km away, with inf DOP and negative std."""
+    """Every epoch thousands of km away, with negative std, no DOP and plenty of
+    satellites (so no filter may skip them for lack of geometry)."""
     n = NUM_CYCLES
     epochs = {
         "offsets": np.full((n, 4), _GARBAGE_M),
         "turns": np.full(n, 3.0),
         "std": np.full((n, 4), -1.0),
-        "num_satellites": np.zeros(n),
-        "dop": np.full(n, np.inf),
+        "num_satellites": np.full(n, 30.0),
+        "dop": np.full(n, np.nan),
         "solution_type": np.full(n, 99, np.int32),
         "available": np.ones(n, bool),
+        "latency": np.full(n, 0.08),
     }
     drive, z = _with_epochs(clean, epochs)
     for name, run in methods.items():

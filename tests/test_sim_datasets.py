@@ -75,7 +75,12 @@ def test_initial_state_is_the_truth_one_step_before(test_split):
     x0, v0, psi0 = d.initial_state[:, 0], d.initial_state[:, 2], d.initial_state[:, 3]
     step = d.truth[:, 0, 0] - x0
     np.testing.assert_allclose(step, v0 * np.cos(psi0) * 0.01, atol=2e-3)
-    # GNSS z lives in the same frame: its open-sky fixes sit on the truth.
+
+def test_gnss_lives_in_the_segment_frame(cfg):
+    # GNSS z lives in the same frame: the RTK receiver's fixed fixes sit on the truth.
+    rtk = cfg.copy_and_resolve_references()
+    rtk.test.receiver_mix = {"rtk_dual": 1.0}
+    d = datasets.generate_split(rtk, "test")
     ok = d.gnss.available & (d.gnss.solution_type == schema.SolutionType.RTK_FIXED)
     err = np.linalg.norm(d.gnss.z[..., :2] - schema.epoch_truth(d)[..., :2], axis=-1)
     assert ok.any() and np.median(err[ok]) < 2.0
@@ -92,9 +97,13 @@ def test_train_short_is_drawn_where_gnss_is_poor(cfg):
     many = cfg.copy_and_resolve_references()
     many.train_short.num_segments = 48
     many.train_long.num_segments = 48
-    short = np.mean(datasets.poor_epochs(datasets.generate_split(many, "train_short")))
-    long = np.mean(datasets.poor_epochs(datasets.generate_split(many, "train_long")))
-    assert short > long + 0.1 and 0.3 < short < 0.8
+    poor = {
+        split: datasets.poor_epochs(
+            datasets.generate_split(many, split), many, datasets.segment_receivers(many, split)
+        ).mean()
+        for split in ("train_short", "train_long")
+    }
+    assert poor["train_short"] > poor["train_long"] + 0.1 and 0.3 < poor["train_short"] < 0.8
 
 
 def test_batches_are_shuffled_resumable_and_cover_the_split(cfg):
@@ -117,7 +126,7 @@ def test_cache_round_trip_and_invalidation(cfg, tmp_path):
     assert _equal(first, datasets.load_or_generate(cfg, "test", str(tmp_path)))
     assert os.path.getmtime(tmp_path / "test.npz") == mtime  # read, not rewritten
     changed = cfg.copy_and_resolve_references()
-    changed.gnss.latency_s = 0.05
+    changed.gnss.doppler.reported_std = 0.05
     regenerated = datasets.load_or_generate(changed, "test", str(tmp_path))
     assert not _equal(first, regenerated)
     (tmp_path / "test.npz").write_bytes(b"half-written")  # a torn file is never read

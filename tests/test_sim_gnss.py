@@ -195,9 +195,12 @@ def test_latency_shifts_fixes_back_along_the_path():
     fixed = rec["available"] & (rec["type"] == SolutionType.RTK_FIXED)
     v = np.abs(drive.truth[0, r - 1 :: r, 2])
     fast = fixed & (v > 5.0)
-    assert np.median(rec["err"][fast] / v[fast]) == pytest.approx(cfg.gnss.latency_s, rel=0.15)
+    latency = drive.gnss.latency[0]
+    lo, hi = cfg.gnss.latency_range_s  # the trip's rtk_dual receiver
+    assert np.ptp(latency) == 0.0 and lo <= latency[0] <= hi  # one latency per route
+    assert np.median(rec["err"][fast] / v[fast]) == pytest.approx(latency[0], rel=0.15)
     assert np.median(rec["err_fix"][fast]) < 0.05
-    cfg.gnss.latency_s = 0.0
+    cfg.gnss.latency_range_s = (0.0, 0.0)
     rec0 = summary.epoch_records(datasets.generate_split(cfg, "trip"), cfg)
     fixed0 = rec0["available"] & (rec0["type"] == SolutionType.RTK_FIXED) & (v > 5.0)
     assert np.median(rec0["err"][fixed0]) < 0.05
@@ -206,7 +209,7 @@ def test_latency_shifts_fixes_back_along_the_path():
 def test_environment_labels_match_the_effects():
     cfg = config.get_data_config("tiny")
     cfg.test.num_segments = 40
-    cfg.gnss.tunnel.p_stale = cfg.gnss.tunnel.p_dead_reckoning = 0.0
+    cfg.test.tunnel_mode = "silent"
     drive = datasets.generate_split(cfg, "test")
     rec = summary.epoch_records(drive, cfg)
     env, ok = rec["env"], rec["available"]

@@ -169,3 +169,22 @@ def test_steering_sign_stationary_and_esc(traj):
     assert 0.01 < np.std(resid - resid.mean(1, keepdims=True)) < 0.06  # noise + quantum
     esc_r = ch[..., schema.CHASSIS_YAW_RATE]
     assert np.max(np.abs(esc_r - traj.yaw_rate)) < np.radians(2.0)
+
+
+def test_vibration_is_resonant_and_grows_with_speed(traj):
+    cfg = config.get_data_config("tiny").imu
+    on = {k: cfg[k] for k in cfg if k.startswith("vibration_")}
+    vib = _imu_cfg(**on)
+    assert np.all(sensors.imu(traj, _rngs(), _imu_cfg(), RATE) != sensors.imu(traj, _rngs(), vib,
+                                                                                 RATE))
+    noise = sensors.imu(traj, _rngs(), vib, RATE) - sensors.imu(traj, _rngs(), _imu_cfg(), RATE)
+    moving, still = traj.v > 10.0, traj.v == 0.0
+    for ch in range(6):
+        assert np.std(noise[..., ch][moving]) > 3.0 * np.std(noise[..., ch][still])
+    # Unit variance, and most of the power near the resonance.
+    x = sensors.resonant_noise(_rngs(), 8000, 15.0, 0.2, RATE)
+    assert abs(x.std() - 1.0) < 0.05
+    power = np.abs(np.fft.rfft(x, axis=1)) ** 2
+    f = np.fft.rfftfreq(8000, 1.0 / RATE)
+    band = (f > 10.0) & (f < 20.0)
+    assert power[:, band].sum() > 0.6 * power.sum()

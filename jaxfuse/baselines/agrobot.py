@@ -42,9 +42,10 @@ Our cycle structure
 
 Training: ``python -m jaxfuse.baselines.agrobot --config configs/default.py --out DIR``
 trains on windows of the train_short and train_long splits (Adam, MSE) and saves the
-parameters as msgpack (``flax.serialization``) in ``DIR/agrobot_params.msgpack`` with a
-JSON log beside it. Training is CPU-sized by default (a few minutes; the paper's code
-trained 3000 epochs).
+parameters as msgpack (``flax.serialization``, behind a SHA-256 header, written
+atomically; :func:`load` raises :class:`jaxfuse.integrity.DamagedFileError` on a damaged
+file) in ``DIR/agrobot_params.msgpack`` with a JSON log beside it. Training is CPU-sized
+by default (a few minutes; the paper's code trained 3000 epochs).
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ import numpy as np
 import optax
 from flax import serialization
 
-from jaxfuse import schema
+from jaxfuse import integrity, schema
 from jaxfuse.baselines import Method, ekf, load_split
 
 WINDOW = 100  # frames per network input (1 s at 100 Hz)
@@ -78,6 +79,7 @@ FIELD_UT = 30.0  # horizontal geomagnetic field, uT (20-50 on Earth)
 # that channel alone lets it learn speed; every other channel is raw, as in the code.
 PHYSICS_SCALE = 1e4
 PARAMS_FILE = "agrobot_params.msgpack"
+LOG_FILE = "agrobot_train.json"
 
 # Per-channel sensor variances of the code's Q (accel, gyro with the ARW / bias
 # instability terms per axis, magnetometer 0.36 uT^2, physics = 3 x accel).
@@ -418,20 +420,34 @@ def train(
     return variables, history
 
 
-def save(params: chex.ArrayTree, directory: str, log: dict) -> None:
-    """Write ``DIR/agrobot_params.msgpack`` and ``DIR/agrobot_train.json``."""
+def save(params: chex.ArrayTree, directory: str | os.PathLike, log: dict) -> None:
+    """Write ``DIR/agrobot_params.msgpack`` (behind a SHA-256 header) and
+    ``DIR/agrobot_train.json``, each atomically (:mod:`jaxfuse.integrity`)."""
     os.makedirs(directory, exist_ok=True)
-    with open(os.path.join(directory, PARAMS_FILE), "wb") as f:
-        f.write(serialization.to_bytes(params))
-    with open(os.path.join(directory, "agrobot_train.json"), "w") as f:
-        json.dump(log, f, indent=1)
+    integrity.write_bytes_record(os.path.join(directory, PARAMS_FILE),
+                                 serialization.to_bytes(params))
+    text = json.dumps(log, indent=1).encode()
+    integrity.atomic_write(os.path.join(directory, LOG_FILE), lambda f: f.write(text))
 
 
-def load(directory: str) -> chex.ArrayTree:
-    """Read parameters written by :func:`save`."""
+def load(directory: str | os.PathLike) -> chex.ArrayTree:
+    """Read parameters written by :func:`save`.
+
+    Raises:
+      jaxfuse.integrity.DamagedFileError: the file is truncated or changed (digest), of
+        an older format, or not this TCN's parameters (train again).
+      FileNotFoundError: no file.
+    """
+    path = os.path.join(directory, PARAMS_FILE)
+    data = integrity.read_bytes_record(path)
     template = init_params(jax.random.key(0))
-    with open(os.path.join(directory, PARAMS_FILE), "rb") as f:
-        return serialization.from_bytes(template, f.read())
+    try:
+        params = serialization.from_bytes(template, data)
+    except Exception as e:  # msgpack and flax raise several types on foreign bytes
+        raise integrity.DamagedFileError(path, f"not Agrobot's parameters ({e})") from e
+    if integrity.tree_structure(params) != integrity.tree_structure(template):
+        raise integrity.DamagedFileError(path, "not Agrobot's parameter tree")
+    return params
 
 
 def main(argv):

@@ -20,8 +20,15 @@ Noise model
   ``gate[i]`` (a chi-square(1) quantile): rejected components are not updated.
 
 The paper's EKF (:func:`paper_params`) has inflation 1, a negligible floor and the gate
-open (1e12); the tuned EKF switches gating, floors and inflation on and has its noise
-fitted on the training split (:mod:`jaxfuse.baselines.fit_ekf`). Same code, other params.
+open (1e12), and compares each fix with the current prediction; the tuned EKF switches
+gating, floors and inflation on and has its noise fitted on the training split
+(:mod:`jaxfuse.baselines.fit_ekf`). Same code, other params. The tuned EKF's params also
+switch on (see :class:`EkfParams`): latency compensation from each epoch's
+``gnss.latency`` (data, per epoch), the geometry gate (a fix whose own flags say it was
+not measured, :func:`jaxfuse.schema.has_geometry`, is no measurement), and the chassis'
+speed as the speed measurement where GNSS gives none or one that disagrees with the
+wheels (a stale fix), so the state speed does not drift through a tunnel; gate-timeout
+resets only take credible fixes (:func:`reset_credible`).
 
 Missing data
 ------------
@@ -39,7 +46,7 @@ sigmoid((gate - r^2/S) / softness), which tends to the hard gate as softness -> 
 from __future__ import annotations
 
 import functools
-import json
+import os
 from typing import NamedTuple
 
 import chex
@@ -47,7 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxfuse import physics, schema
+from jaxfuse import integrity, physics, schema
 from jaxfuse.baselines import Method
 
 NUM_TYPE_ROWS = schema.NUM_SOLUTION_TYPES + 1  # UNKNOWN gets row 0
@@ -58,6 +65,11 @@ RESET_AFTER_EPOCHS = 25.0  # 5 s of rejected fixes at 5 Hz before a reset to GNS
 # A fix counts towards a reset only if its DOP is below this (or unreported): receivers
 # flag the stale and dead-reckoned fixes they emit in tunnels with DOP 99.99.
 RESET_MAX_DOP = 10.0
+# A GNSS speed is used (and reset to) only if it agrees with the chassis' speed within
+# (absolute m/s, fraction of the speed): wheel-speed scale errors are 1-2 %, a fix
+# latency of 0.1 s at 3 m/s^2 is 0.3 m/s (a harder brake only hands the speed to the
+# chassis stand-in); a stale fix repeats a speed the car left long ago.
+RESET_SPEED_TOLERANCE = (0.75, 0.05)
 # Reported std is trusted within these bounds (m, m/s or rad): beyond them a receiver's
 # figure is garbage, and an infinite or zero variance would break the Cholesky solve.
 STD_RANGE = (1e-3, 1e4)
@@ -78,6 +90,20 @@ class EkfParams(NamedTuple):
         component is reset to the fix (inf: never). Without it a state that drifted
         further than its covariance admits (a long tunnel) rejects every later fix and
         never recovers: PX4's EKF2 resets to GPS after a timeout for the same reason.
+      compensate_latency: ``[]`` 1.0: the innovation is taken against the state when the
+        fix was measured (:func:`jaxfuse.schema.state_at_fix` with the epoch's
+        ``latency``); 0.0: against the current prediction (the paper's EKF). A switch,
+        not fitted.
+      geometry_gate: ``[]`` 1.0: fixes whose own flags say they were not measured
+        (``~schema.has_geometry``: DOP 99.99, fewer than 4 satellites) are not
+        measurements (neither used nor counted towards a reset); 0.0: they are used like
+        any fix (the paper's EKF, ungated). A switch, not fitted.
+      chassis_speed: ``[]`` 1.0: on an epoch whose GNSS speed is no measurement (no
+        message, NaN, no geometry) the chassis' speed is used as one, with std
+        ``exp(log_chassis_speed_std)``; 0.0: never (the paper's EKF). The state speed
+        integrates the chassis' acceleration, whose grade and bias errors make it drift
+        by tens of m/s in a long tunnel otherwise. A switch, not fitted.
+      log_chassis_speed_std: ``[]`` log std of that speed measurement (m/s), fitted.
     """
 
     log_process_std: chex.Array
@@ -87,6 +113,10 @@ class EkfParams(NamedTuple):
     log_inflation: chex.Array
     gate: chex.Array
     gate_timeout: chex.Array
+    compensate_latency: chex.Array
+    geometry_gate: chex.Array
+    chassis_speed: chex.Array
+    log_chassis_speed_std: chex.Array
 
 
 class EkfCarry(NamedTuple):
@@ -139,6 +169,10 @@ def paper_params() -> EkfParams:
         log_inflation=_log_rows(1.0),
         gate=jnp.full((4,), GATE_OPEN, jnp.float32),
         gate_timeout=jnp.full((4,), jnp.inf, jnp.float32),
+        compensate_latency=jnp.zeros((), jnp.float32),
+        geometry_gate=jnp.zeros((), jnp.float32),
+        chassis_speed=jnp.zeros((), jnp.float32),
+        log_chassis_speed_std=jnp.log(jnp.asarray(0.3, jnp.float32)),
     )
 
 
@@ -151,6 +185,9 @@ def tuned_initial_params() -> EkfParams:
         log_floor=_log_rows([0.3, 0.3, 0.05, 0.01]),
         gate=jnp.full((4,), CHI2_1DOF_999, jnp.float32),
         gate_timeout=jnp.full((4,), RESET_AFTER_EPOCHS, jnp.float32),
+        compensate_latency=jnp.ones((), jnp.float32),
+        geometry_gate=jnp.ones((), jnp.float32),
+        chassis_speed=jnp.ones((), jnp.float32),
     )
 
 
@@ -249,6 +286,33 @@ def predict(
     return predicted, symmetrize(cov)
 
 
+def speed_agrees(gnss: schema.GnssEpochs, speed_reference: chex.Array) -> chex.Array:
+    """``[]`` bool: the fix's speed is within :data:`RESET_SPEED_TOLERANCE` of the
+    chassis' speed ``speed_reference`` (m/s) and physical (False where it is NaN)."""
+    z_v = jnp.where(jnp.isfinite(gnss.z[2]), gnss.z[2], jnp.inf)
+    tolerance = RESET_SPEED_TOLERANCE[0] + RESET_SPEED_TOLERANCE[1] * jnp.abs(speed_reference)
+    return (jnp.abs(z_v - speed_reference) <= tolerance) & (jnp.abs(z_v) <= schema.MAX_SPEED)
+
+
+def reset_credible(
+    gnss: schema.GnssEpochs, speed_reference: chex.Array | None = None
+) -> chex.Array:
+    """``[4]`` bool: components of one epoch that a gate-timeout reset may take.
+
+    A reset throws the filter's estimate away for the fix, so it needs more than the
+    gate's own input: the fix must be measured (:func:`jaxfuse.schema.has_geometry`), with
+    a DOP below :data:`RESET_MAX_DOP` (or unreported), and its speed must agree with the
+    chassis' speed (:func:`speed_agrees`): a stale or dead-reckoned fix repeats the speed
+    of its last real epoch, and a receiver that reports no DOP gives no other sign of it.
+    ``speed_reference`` None: no speed check.
+    """
+    observed = gnss.available & jnp.isfinite(gnss.z)
+    credible = observed & schema.has_geometry(gnss) & ~(gnss.dop >= RESET_MAX_DOP)
+    if speed_reference is None:
+        return credible
+    return credible.at[2].set(credible[2] & speed_agrees(gnss, speed_reference))
+
+
 def update(
     params: EkfParams,
     x_pred: chex.Array,
@@ -257,19 +321,35 @@ def update(
     gate_softness: float | None = None,
     x_measured: chex.Array | None = None,
     rejected: chex.Array | None = None,
+    speed_reference: chex.Array | None = None,
 ) -> tuple[chex.Array, chex.Array, chex.Array, chex.Array]:
     """The gated, masked full-state update with one epoch.
+
+    Which fixes count, in order (hard gate):
+
+    1. Observed: the epoch has a message and the component is finite.
+    2. Measured: with ``params.geometry_gate`` on, a fix whose own flags say there was no
+       geometry (``~schema.has_geometry``) is no measurement at all, whatever its std;
+       with ``params.chassis_speed`` on, neither is a GNSS speed that disagrees with the
+       chassis' (:func:`speed_agrees`; a stale fix from a receiver that flags nothing).
+    3. Accepted: measured and inside the gate (nis <= ``params.gate``), or reset.
+    4. Reset: measured, credible (:func:`reset_credible`) and rejected on
+       ``params.gate_timeout`` consecutive credible epochs: the component takes the fix.
+       Only credible rejections count; an accepted fix restarts the count, any other
+       epoch leaves it as it is.
 
     Args:
       params: :class:`EkfParams`.
       x_pred: ``[4]`` prior state.
       cov: ``[4, 4]`` prior covariance.
       gnss: one epoch (arrays without the ``N`` axis).
-      gate_softness: None for the hard gate; > 0 for the soft gate used while fitting.
+      gate_softness: None for the hard gate; > 0 for the soft gate used while fitting
+        (no resets; no-geometry fixes are still excluded when the geometry gate is on).
       x_measured: the predicted state at the time the fix was measured (a delayed fix),
         whose innovation corrects ``x_pred``; None for ``x_pred`` itself.
-      rejected: ``[4]`` consecutive gated-out plausible fixes so far (None: zeros); at
-        ``params.gate_timeout`` the component is reset to the fix (hard gate only).
+      rejected: ``[4]`` consecutive credible, gated-out fixes so far (None: zeros).
+      speed_reference: the chassis' speed at the epoch (m/s) for :func:`reset_credible`
+        and as the stand-in speed measurement (``params.chassis_speed``); None: neither.
 
     Returns:
       (posterior state ``[4]``, posterior covariance ``[4, 4]``, accepted ``[4]`` bool,
@@ -278,22 +358,36 @@ def update(
     x_measured = x_pred if x_measured is None else x_measured
     rejected = jnp.zeros(4) if rejected is None else rejected
     observed = gnss.available & jnp.isfinite(gnss.z)
+    measured = observed & (schema.has_geometry(gnss) | (params.geometry_gate < 0.5))
+    if speed_reference is not None:
+        # With the chassis' speed at hand, a GNSS speed far from it is no measurement.
+        agrees = speed_agrees(gnss, speed_reference) | (params.chassis_speed < 0.5)
+        measured = measured.at[2].set(measured[2] & agrees)
     z = jnp.where(observed, gnss.z, x_measured)  # before any arithmetic: no NaN in gradients
     residual = physics.innovation(z, x_measured)
     variance = measurement_variance(params, gnss)
     nis = residual**2 / (jnp.diagonal(cov) + variance)
-    plausible = observed & ~(gnss.dop >= RESET_MAX_DOP)  # NaN DOP (unreported) counts
+    credible = measured & reset_credible(gnss, speed_reference)
     if gate_softness is None:
-        reset = plausible & (rejected >= params.gate_timeout)
+        reset = credible & (rejected >= params.gate_timeout)
         # A reset takes the fix: the prior's variance of that component grows by r^2.
         cov = cov + jnp.diag(jnp.where(reset, residual**2, 0.0))
-        accepted = observed & ((nis <= params.gate) | reset)
+        accepted = measured & ((nis <= params.gate) | reset)
     else:
         weight = jax.nn.sigmoid((params.gate - nis) / gate_softness)
         variance = variance / jnp.maximum(weight, _MIN_GATE_WEIGHT)
-        accepted = observed
-    rejected = jnp.where(accepted, 0.0, rejected + plausible)
-    x, cov = masked_update(x_pred, cov, residual, variance, accepted.astype(cov.dtype))
+        accepted = measured
+    rejected = jnp.where(accepted, 0.0, rejected + credible)
+    mask = accepted
+    if speed_reference is not None:
+        # No GNSS speed this epoch: the chassis' speed stands in (params.chassis_speed).
+        stand_in = (params.chassis_speed > 0.5) & ~measured[2] & jnp.isfinite(speed_reference)
+        reference = jnp.where(stand_in, speed_reference, x_pred[2])
+        residual = residual.at[2].set(jnp.where(stand_in, reference - x_pred[2], residual[2]))
+        variance = variance.at[2].set(
+            jnp.where(stand_in, jnp.exp(2.0 * params.log_chassis_speed_std), variance[2]))
+        mask = mask.at[2].set(mask[2] | stand_in)
+    x, cov = masked_update(x_pred, cov, residual, variance, mask.astype(cov.dtype))
     return _wrap_heading(x), cov, accepted, rejected
 
 
@@ -302,27 +396,32 @@ def cycle(
     carry: EkfCarry,
     inputs: schema.Cycles,
     gate_softness: float | None = None,
-    delay_steps: int = 0,
 ) -> tuple[EkfCarry, EkfOutputs]:
     """One cycle (R predictions, one update) for one vehicle.
+
+    With ``params.compensate_latency`` on, the fix is compared with the state when it was
+    measured, ``inputs.gnss.latency`` s before the epoch
+    (:func:`jaxfuse.schema.state_at_fix`, interpolated between the cycle's states), and
+    the innovation corrects the current prediction (the usual delayed-measurement
+    approximation, as PX4's EKF2 does with its GPS delay); off, it is compared with the
+    current prediction.
 
     Args:
       params: :class:`EkfParams`.
       carry: :class:`EkfCarry`.
       inputs: frames ``[R, ...]`` and one epoch (a ``CycleInputs``-like pair).
       gate_softness: see :func:`update`.
-      delay_steps: the receiver's fix latency in prediction steps (static, < R): the
-        innovation is taken against the prediction that many steps before the epoch and
-        corrects the current state (the usual delayed-measurement approximation, as
-        PX4's EKF2 does with its GPS delay).
 
     Returns:
       (next carry, :class:`EkfOutputs`).
     """
     predicted, cov = predict(params, carry, inputs.frames)
-    x_measured = schema.state_at_fix(predicted, delay_steps)
+    at_fix = schema.state_at_fix(carry.state, predicted, inputs.frames.dt, inputs.gnss.latency)
+    x_measured = jnp.where(params.compensate_latency > 0.5, at_fix, predicted[-1])
+    speed_reference = inputs.frames.chassis[-1, schema.CHASSIS_SPEED]
     x, cov, accepted, rejected = update(
-        params, predicted[-1], cov, inputs.gnss, gate_softness, x_measured, carry.rejected
+        params, predicted[-1], cov, inputs.gnss, gate_softness, x_measured, carry.rejected,
+        speed_reference,
     )
     return EkfCarry(x, cov, rejected), EkfOutputs(predicted, x, cov, accepted)
 
@@ -332,52 +431,62 @@ def run(
     carry: EkfCarry,
     cycles: schema.Cycles,
     gate_softness: float | None = None,
-    delay_steps: int = 0,
 ) -> tuple[EkfCarry, EkfOutputs]:
     """The EKF over N cycles of one vehicle, one ``lax.scan``.
 
     Args:
       params: :class:`EkfParams`.
       carry: from :func:`init_carry`.
-      cycles: frames ``[N, R, ...]``, epochs ``[N, ...]``.
+      cycles: frames ``[N, R, ...]``, epochs ``[N, ...]`` (with their per-epoch latency).
       gate_softness: see :func:`update`.
-      delay_steps: see :func:`cycle`.
 
     Returns:
       (final carry, :class:`EkfOutputs` with a leading ``[N]`` axis).
     """
     chex.assert_rank(cycles.frames.dt, 2)
-    body = functools.partial(
-        cycle, params, gate_softness=gate_softness, delay_steps=delay_steps
-    )
-    return jax.lax.scan(body, carry, cycles)
+    return jax.lax.scan(functools.partial(cycle, params, gate_softness=gate_softness), carry,
+                        cycles)
 
 
-def save_params(params: EkfParams, path: str, metadata: dict | None = None) -> None:
-    """Write params (and optional metadata) as JSON."""
-    record = {
-        "params": {k: np.asarray(v).tolist() for k, v in params._asdict().items()},
-        "metadata": metadata or {},
-    }
-    with open(path, "w") as f:
-        json.dump(record, f, indent=1)
+FORMAT = "jaxfuse.ekf_params/2"
 
 
-def load_params(path: str) -> EkfParams:
-    """Read params written by :func:`save_params`."""
-    with open(path) as f:
-        record = json.load(f)["params"]
-    return EkfParams(**{k: jnp.asarray(record[k], jnp.float32) for k in EkfParams._fields})
+def save_params(params: EkfParams, path: str | os.PathLike, metadata: dict | None = None) -> None:
+    """Write params (and optional metadata) as JSON, atomically, with a digest of the
+    params (:func:`jaxfuse.integrity.write_json_record`)."""
+    arrays = {k: np.asarray(v, np.float32) for k, v in params._asdict().items()}
+    integrity.write_json_record(path, FORMAT, arrays, metadata or {})
+
+
+def load_params(path: str | os.PathLike) -> EkfParams:
+    """Read params written by :func:`save_params`.
+
+    Raises:
+      jaxfuse.integrity.DamagedFileError: the file is truncated, not JSON, of another
+        format or version, misses a field, or its digest does not match (refit it).
+      FileNotFoundError: no file.
+    """
+    arrays = integrity.read_json_record(path, FORMAT)
+    missing = [k for k in EkfParams._fields if k not in arrays]
+    if missing:
+        raise integrity.DamagedFileError(path, f"missing params {missing}")
+    try:
+        params = EkfParams(**{k: jnp.asarray(arrays[k], jnp.float32) for k in EkfParams._fields})
+    except (TypeError, ValueError) as e:
+        raise integrity.DamagedFileError(path, f"unreadable params ({e})") from e
+    expected = jax.tree.map(jnp.shape, paper_params())
+    if jax.tree.map(jnp.shape, params) != expected:
+        raise integrity.DamagedFileError(path, "params of the wrong shapes")
+    return params
 
 
 def paper_method() -> Method:
-    """The paper's EKF as a :class:`jaxfuse.baselines.Method`."""
+    """The paper's EKF as a :class:`jaxfuse.baselines.Method`: no gate, no latency
+    compensation (its params' switches are off)."""
     return Method("EKF (paper)", paper_params(), init_carry, run)
 
 
-def tuned_method(params: EkfParams, delay_steps: int = 0) -> Method:
-    """The tuned EKF (fitted ``params``, hard gate, fix latency compensated over
-    ``delay_steps``) as a :class:`jaxfuse.baselines.Method`."""
-    return Method(
-        "EKF (tuned)", params, init_carry, functools.partial(run, delay_steps=delay_steps)
-    )
+def tuned_method(params: EkfParams) -> Method:
+    """The tuned EKF (fitted ``params``: hard gate with the geometry gate, latency
+    compensated from each epoch's ``latency``) as a :class:`jaxfuse.baselines.Method`."""
+    return Method("EKF (tuned)", params, init_carry, run)

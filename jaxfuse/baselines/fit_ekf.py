@@ -8,8 +8,9 @@ The EKF is differentiable JAX, so its noise parameters are fitted like a network
 EKF's updates against the truth at each epoch, averaged over epochs and segments. The
 hard gate has no gradient, so fitting uses the soft gate of :mod:`jaxfuse.baselines.ekf`
 (``gate_softness``); evaluation uses the hard one. Fitted: the process noise, the fallback
-std, and the floor and inflation per solution type; the gate thresholds (chi-square(1)
-99.9 %) and the initial covariance stay fixed. Minibatches alternate between the
+std (for receivers reporting none), the chassis-speed stand-in's std, and the floor and
+inflation per solution type (UNKNOWN included); the gate thresholds (chi-square(1) 99.9 %),
+the switches and the initial covariance stay fixed. Minibatches alternate between the
 train_long and train_short splits and are drawn from a seeded generator, so the fit is
 reproducible from the command. The result is JSON (:func:`ekf.save_params`) with the
 loss history in its metadata.
@@ -30,7 +31,8 @@ import optax
 from jaxfuse import losses, schema
 from jaxfuse.baselines import ekf, load_split
 
-FITTED = ("log_process_std", "log_fallback_std", "log_floor", "log_inflation")
+FITTED = ("log_process_std", "log_fallback_std", "log_floor", "log_inflation",
+          "log_chassis_speed_std")
 
 
 class FitSettings(NamedTuple):
@@ -43,18 +45,14 @@ class FitSettings(NamedTuple):
     seed: int = 0
 
 
-def make_loss(
-    loss_config: ml_collections.ConfigDict, gate_softness: float | None, delay_steps: int = 0
-):
-    """``loss(params, drive) -> scalar``: mean absolute loss per epoch over a batch
-    (``delay_steps``: the fix latency the filter compensates, see :func:`ekf.cycle`)."""
+def make_loss(loss_config: ml_collections.ConfigDict, gate_softness: float | None):
+    """``loss(params, drive) -> scalar``: mean absolute loss per epoch over a batch (the
+    fix latency is each epoch's ``gnss.latency``, compensated as ``params`` says)."""
     beta = jnp.asarray(loss_config.beta, jnp.float32)
 
     def one(params, initial_state, cycles, truth):
         carry = ekf.init_carry(params, initial_state)
-        _, out = ekf.run(
-            params, carry, cycles, gate_softness=gate_softness, delay_steps=delay_steps
-        )
+        _, out = ekf.run(params, carry, cycles, gate_softness=gate_softness)
         return losses.absolute_loss(out.updated, truth, beta, loss_config.huber_delta).mean()
 
     def loss(params, drive):
@@ -74,23 +72,23 @@ def fit(
     settings: FitSettings,
     initial: ekf.EkfParams | None = None,
     log_every: int = 10,
-    delay_steps: int = 0,
 ) -> tuple[ekf.EkfParams, list[tuple[int, float]]]:
     """Adam on the soft-gated loss, minibatches alternating over ``drives``.
 
     Args:
-      drives: batched drives (leading segment axis); each may have its own length.
+      drives: batched drives (leading segment axis); each may have its own length, and
+        within one the segments may come from different receivers (their std, flags and
+        latency are data).
       loss_config: ``config.loss``.
       settings: :class:`FitSettings`.
       initial: starting params (default :func:`ekf.tuned_initial_params`).
       log_every: record the mean loss every this many steps.
-      delay_steps: the fix latency in prediction steps the filter compensates.
 
     Returns:
       (fitted params, [(step, mean soft-gated loss over the last ``log_every`` steps)]).
     """
     params = ekf.tuned_initial_params() if initial is None else initial
-    loss = make_loss(loss_config, settings.gate_softness, delay_steps)
+    loss = make_loss(loss_config, settings.gate_softness)
     # Cosine decay: minibatch losses are noisy (a tunnel or an outlier in one batch), and
     # the decay lets the last steps settle instead of ending on one batch's kick.
     optimizer = optax.adam(optax.cosine_decay_schedule(settings.learning_rate, settings.steps))
@@ -133,13 +131,12 @@ def main(argv):
     start = time.time()
     drives = [load_split(config.data, split, FLAGS.cache_dir, FLAGS.segments)
               for split in ("train_long", "train_short")]
-    delay = config.model.gnss_delay_steps
-    params, history = fit(drives, config.loss, settings, delay_steps=delay)
+    params, history = fit(drives, config.loss, settings)
     for step_, value in history:
         print(f"step {step_:4d}  loss {value:.4f}")
     evaluation = drives[0]
     before = float(jax.jit(make_loss(config.loss, None))(ekf.paper_params(), evaluation))
-    after = float(jax.jit(make_loss(config.loss, None, delay))(params, evaluation))
+    after = float(jax.jit(make_loss(config.loss, None))(params, evaluation))
     print(f"hard-gate loss on train_long: paper {before:.4f}, tuned {after:.4f}")
     metadata = {
         "settings": settings._asdict(), "loss": history, "wall_s": time.time() - start,

@@ -71,8 +71,7 @@ def main(argv):
     methods = [gnss.method(), ekf.paper_method()]
     ekf_params = FLAGS["ekf-params"].value
     if ekf_params:
-        methods.append(ekf.tuned_method(ekf.load_params(ekf_params),
-                                        FLAGS.config.model.gnss_delay_steps))
+        methods.append(ekf.tuned_method(ekf.load_params(ekf_params)))
     else:
         print("EKF (tuned): no --ekf-params given, row left out")
     if FLAGS.agrobot:

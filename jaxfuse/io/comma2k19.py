@@ -15,10 +15,14 @@ What the reader does, and why:
   trimmed to where IMU, CAN, GNSS and truth all exist. ``gnss_rate="native"`` keeps the
   10 Hz fixes (R = 10); ``gnss_rate=5.0`` keeps every second one (R = 20).
 * **Latency.** The u-blox fix is about 80 ms older than its time stamp says. With
-  ``compensate_latency=True`` and no ``latency`` given, the reader finds it from the data:
+  ``compensate_latency=True`` and no ``latency`` given, the reader finds it from the data
+  with :func:`jaxfuse.io.resample.estimate_latency` (shared with the open log format):
   the shift s (a 5 ms grid search over [-0.1, 0.4] s, refined by a parabola through the
   best three) minimising the RMS horizontal distance between the fixes and the truth
-  interpolated at (fix time - s). Fixes are then placed at (fix time - s).
+  interpolated at (fix time - s). Fixes are then placed at (fix time - s), so the drive's
+  ``gnss.latency`` is 0 on every epoch (the info's ``latency`` says what was removed);
+  with ``compensate_latency=False`` the fixes stay at their stamps and ``gnss.latency``
+  is still 0 (the filters then see the uncompensated lag).
 * **Frames.** IMU [forward, right, down] becomes [forward, left, up] (y and z negated).
   The phone is mounted pitched about 3 degrees and yawed about 1 degree from the car;
   with ``mount_calibration=True`` (default, needs the truth) the IMU is rotated into the
@@ -65,6 +69,8 @@ from jaxfuse.io.resample import (
     GnssTable,
     assemble_drive,
     decimate_grid,
+    estimate_latency,
+    fix_rms,
     make_grid,
     resample,
     resample_truth,
@@ -95,7 +101,6 @@ _SECONDS_PER_WEEK = 604800.0
 MIN_COG_SPEED = 0.5  # m/s, below which course over ground is meaningless
 _MOUNT_MIN_SPEED = 3.0  # m/s, travel direction used for the mount calibration
 DERIVED_CHASSIS = ("stationary", "accel_forward", "accel_lateral", "yaw_rate")
-_LATENCY_SEARCH = np.arange(-0.1, 0.4 + 1e-9, 0.005)  # s
 
 _LOGS = {
     "accelerometer": "processed_log/IMU/accelerometer",
@@ -244,27 +249,6 @@ def _mount_rotation(flu_to_enu: np.ndarray, v_enu: np.ndarray) -> np.ndarray:
     return np.stack([forward, np.cross(up, forward), up])
 
 
-def _fix_rms(fix_t, fix_en, truth_t, truth_en, shifts) -> np.ndarray:
-    """RMS horizontal distance, m, of fixes to the truth at (fix time - shift), per shift."""
-    t = fix_t[None, :] - np.asarray(shifts, np.float64)[:, None]
-    inside = (t >= truth_t[0]) & (t <= truth_t[-1])
-    east = np.interp(t, truth_t, truth_en[:, 0]) - fix_en[None, :, 0]
-    north = np.interp(t, truth_t, truth_en[:, 1]) - fix_en[None, :, 1]
-    sq = np.where(inside, east**2 + north**2, 0.0)
-    return np.sqrt(sq.sum(1) / np.maximum(inside.sum(1), 1))
-
-
-def _estimate_latency(fix_t, fix_en, truth_t, truth_en) -> float:
-    """The fix latency, s: grid search of the shift, refined by a parabola."""
-    shifts = _LATENCY_SEARCH
-    errors = _fix_rms(fix_t, fix_en, truth_t, truth_en, shifts)
-    i = int(np.clip(np.argmin(errors), 1, shifts.size - 2))
-    e0, e1, e2 = errors[i - 1 : i + 2]
-    curvature = e0 - 2 * e1 + e2
-    offset = 0.5 * (e0 - e2) / curvature if curvature > 0 else 0.0
-    return float(shifts[i] + np.clip(offset, -1.0, 1.0) * (shifts[1] - shifts[0]))
-
-
 def _satellites(fix_gps_s, raw) -> tuple[np.ndarray, np.ndarray]:
     """Per fix: raw_gnss_ublox rows of its epoch and their median pseudorange std."""
     num = np.full(fix_gps_s.size, np.nan)
@@ -356,10 +340,10 @@ def _to_drive(
     if not compensate_latency:
         shift = 0.0
     elif latency is None:
-        shift = _estimate_latency(fix_t, fix_enu, pose_t, truth_state[:, :2])
+        shift = estimate_latency(fix_t, fix_enu, pose_t, truth_state[:, :2])
     else:
         shift = float(latency)
-    rms_raw, rms_after = _fix_rms(fix_t, fix_enu, pose_t, truth_state[:, :2], [0.0, shift])
+    rms_raw, rms_after = fix_rms(fix_t, fix_enu[:, :2], pose_t, truth_state[:, :2], [0.0, shift])
     fix_t = fix_t - shift
 
     streams_t = [logs[name][0] for name in ("speed", "wheel_speed", "steering")]
@@ -393,6 +377,7 @@ def _to_drive(
         solution_type=np.full(m, SolutionType.UNKNOWN),
         environment=np.full(m, Environment.UNKNOWN),
         available=np.ones(m, bool),
+        latency=np.zeros(m),  # the fixes are at their measurement times
     )
     drive = validate_drive(
         assemble_drive(grid, imu, chassis, table, resample_truth(grid, pose_t, truth_state))

@@ -1,4 +1,4 @@
-"""The jaxfuse open log format: one CSV table per sensor stream, plus ``meta.json``.
+"""The jaxfuse open log format: one table per sensor stream, plus ``meta.json``.
 
 A log is a directory::
 
@@ -9,12 +9,16 @@ A log is a directory::
                  accel_lateral, yaw_rate                             required
     gnss.csv     t, x, y, v, psi, std_x, std_y, std_v, std_psi,
                  num_satellites, dop, solution_type
-                 [, available, environment]                         required
+                 [, available, environment, latency]                required
     truth.csv    t, x, y, v, psi                                    optional
 
-Each CSV has a header row naming its columns (any order; other columns are ignored) and
-one row per sample. ``nan`` marks a missing value. Every stream has its own timestamps,
-all on one clock, strictly increasing within a file.
+Each table is a CSV file (the default) or a Parquet file of the same name and columns
+(``imu.parquet``, ...; reading or writing one needs pyarrow, ``pip install -e
+".[parquet]"``). A log may mix the two, one file per stream (both ``imu.csv`` and
+``imu.parquet`` is refused as ambiguous). A CSV has a header row naming its columns; in
+either kind columns come in any order and other columns are ignored, one row per sample.
+``nan`` or an empty cell (a null in Parquet) marks a missing value. Every stream has its
+own timestamps, all on one clock, strictly increasing within a file.
 
 Units and frames (SI throughout; the schema's, see :mod:`jaxfuse.schema`):
 
@@ -24,36 +28,73 @@ Units and frames (SI throughout; the schema's, see :mod:`jaxfuse.schema`):
 * chassis: ``speed`` m/s (negative reversing), wheel speeds m/s (unsigned),
   ``steering_wheel_angle`` rad (positive turning left), ``stationary`` 0/1,
   ``accel_forward``, ``accel_lateral`` m/s^2 (vehicle x, y), ``yaw_rate`` rad/s (about
-  vehicle z). A channel the car lacks is a column of ``nan``.
+  vehicle z). A channel the car lacks is a column of ``nan`` (see
+  :func:`derive_missing_chassis`).
 * gnss: ``x, y`` metres east and north of the origin in ``meta.json`` (local ENU),
   ``v`` m/s, ``psi`` rad (ENU yaw, counter-clockwise from east), ``std_*`` the receiver's
   standard deviations in the same units, ``num_satellites``, ``dop`` (horizontal DOP),
-  ``solution_type`` an integer :class:`~jaxfuse.schema.SolutionType` (-1 unknown).
-  ``nan`` in ``v`` or ``psi`` means not measured (the filters treat it as unobserved),
-  ``nan`` in a quality column means not reported. Optional ``available`` (0/1, default
-  1: a row that stands for an epoch with no message) and ``environment`` (an integer
-  :class:`~jaxfuse.schema.Environment`, default -1).
+  ``solution_type`` an integer :class:`~jaxfuse.schema.SolutionType` (-1 or ``nan``:
+  not reported). ``nan`` in ``v`` or ``psi`` means not measured (the filters treat it as
+  unobserved), ``nan`` in a quality column means not reported. Optional ``available``
+  (0/1, default 1: a row that stands for an epoch with no message), ``environment`` (an
+  integer :class:`~jaxfuse.schema.Environment`, -1 or ``nan`` unknown) and ``latency``
+  (the fix's age at its ``t``, s, in [0, 1]; ``nan`` only on rows with ``available`` 0).
+  Rows stay at their ``t``: the latency is data for the filters, which compare each fix
+  with their prediction ``latency`` s before its epoch.
 * truth: ``x, y, v, psi`` as for gnss. Without it the drive's truth is NaN.
 
 ``meta.json`` keys: ``format`` ("jaxfuse-log"), ``version`` (1), ``frame`` and ``units``
 (informative), ``origin`` ({"lat_deg", "lon_deg", "alt_m"} or null), ``rate_hz`` (the
-prediction rate, default 100), ``predictions_per_update`` (R, or null) and ``t_initial``
-(the initial state's time, or null).
+prediction rate, default 100), ``predictions_per_update`` (R, or null), ``t_initial``
+(the initial state's time, or null) and ``gnss_latency_s`` (optional: how old every fix
+is at its ``t``, s, in [0, 1], or null).
+
+Fix latency, in order: the gnss table's ``latency`` column (per row; meta.json must then
+not give ``gnss_latency_s`` too); else ``gnss_latency_s`` on every epoch; else, where the
+log has a truth, the latency estimated from it with
+:func:`jaxfuse.io.resample.estimate_latency` (as the comma2k19 reader does), clipped to
+[0, 0.4] s (the search range) and announced in an :class:`~jaxfuse.schema.InputWarning`
+naming the file and the value; else 0, with an InputWarning that it is unknown. The
+source is in :attr:`LogInfo.latency_source` (:func:`read_log`). :func:`write_drive`
+writes ``gnss_latency_s`` when the drive's latency is one value on every epoch and the
+``latency`` column otherwise.
 
 Reading. A log whose IMU and chassis share timestamps, whose GNSS rows fall on every R-th
 of them and whose first step follows ``t_initial`` is already on a prediction grid (the
 writer's output): it is read as it is, so a drive written and read back is identical.
 Any other log is resampled by :mod:`jaxfuse.io.resample`, as the comma2k19 reader is:
-epochs at the GNSS rows' times, ``rate_hz`` predictions between them, IMU, chassis and
-truth interpolated. The reader validates: missing files and columns, times that are not
-strictly increasing, non-finite values in required columns (every IMU and truth column,
-``t``, and ``x, y`` of available GNSS rows) and values out of physical range, which is how
-wrong units show (|speed| > 100 m/s suggests km/h, |angle| > 2 pi suggests degrees, a
-rate > 10 rad/s suggests deg/s, an acceleration > 100 m/s^2 suggests mm/s^2 or the like).
-Every failure raises a ValueError (FileNotFoundError for a missing file) naming the
-file, the column and row, what was expected and what was found.
+epochs at the GNSS rows' times, ``rate_hz`` predictions between them (a gap of 1.5 GNSS
+periods, give or take float noise, is always two cycles, see
+:func:`jaxfuse.io.resample.gap_periods`), IMU, chassis and truth interpolated.
 
-Parquet is not supported yet: pyarrow is not a dependency.
+Validation. The reader refuses, with a ValueError (FileNotFoundError for a missing file,
+ImportError for a Parquet file without pyarrow) naming the file, the column and row, what
+was expected and what was found:
+
+* missing files and columns, cells that are not numbers, times that are not strictly
+  increasing, non-finite values in required columns (``t`` and every truth column; NaN
+  IMU and chassis samples are interpolated, see below), infinite values anywhere;
+* values out of physical range, which is how wrong units show (|speed| > 100 m/s
+  suggests km/h, |angle| > 2 pi suggests degrees, a rate > 10 rad/s suggests deg/s, an
+  acceleration > 100 m/s^2 suggests mm/s^2 or the like);
+* a chassis ``speed`` (or a wheel speed) in km/h below 100 km/h: over the moving part of
+  the drive (reference above 1 m/s, at least 10 samples) its median ratio to the GNSS
+  speed, the truth speed or the other chassis speeds (wheels for ``speed``, ``speed``
+  for a wheel) lies in [3.0, 4.3], about the 3.6 of km/h to m/s;
+* an IMU or chassis stream sampled below :data:`MIN_RATE_FRACTION` of the prediction
+  grid's rate (a 5 Hz IMU, say): interpolating it onto the grid would invent the motion
+  between its samples, so it is refused rather than silently smoothed (set ``rate_hz``
+  in meta.json to a rate the streams support);
+* a ``gnss_latency_s`` or ``latency`` outside [0, 1] s, ``solution_type`` or
+  ``environment`` outside their enums, negative std, satellites or DOP, ``available``
+  other than 0/1.
+
+It repairs, with an :class:`~jaxfuse.schema.InputWarning` naming the file: NaN IMU and
+chassis samples (interpolated and counted, :func:`jaxfuse.io.resample.fill_missing`),
+absent chassis channels (derived, :func:`derive_missing_chassis`), and an available GNSS
+row whose ``x`` or ``y`` is NaN: it is read as an epoch with no message (the warning
+names the column and the first data row; the schema's own check would only name an
+epoch index).
 """
 
 from __future__ import annotations
@@ -68,10 +109,13 @@ import numpy as np
 
 from jaxfuse.io.resample import (
     DEFAULT_RATE_HZ,
+    LATENCY_SEARCH,
     GnssTable,
     Grid,
     assemble_drive,
+    estimate_latency,
     fill_missing,
+    fix_rms,
     make_grid,
     resample,
     resample_truth,
@@ -88,6 +132,7 @@ from jaxfuse.schema import (
     IMU_CHANNELS,
     MAX_ACCEL,
     MAX_ANGLE,
+    MAX_LATENCY,
     MAX_RATE,
     MAX_SPEED,
     MAX_STEERING,
@@ -100,11 +145,13 @@ from jaxfuse.schema import (
     SensorFrames,
     SolutionType,
     predictions_per_update,
+    refuse_first,
     validate_drive,
 )
 
 FORMAT_NAME = "jaxfuse-log"
 FORMAT_VERSION = 1
+FILE_FORMATS = ("csv", "parquet")
 IMU_COLUMNS = ("t", *IMU_CHANNELS)
 CHASSIS_COLUMNS = ("t", *CHASSIS_CHANNELS)
 GNSS_COLUMNS = (
@@ -121,40 +168,106 @@ GNSS_COLUMNS = (
     "dop",
     "solution_type",
 )
-GNSS_OPTIONAL_COLUMNS = ("available", "environment")
+GNSS_OPTIONAL_COLUMNS = ("available", "environment", "latency")
 TRUTH_COLUMNS = ("t", *STATE_NAMES)
+_INT_COLUMNS = ("solution_type", "available", "environment")
+
+MIN_RATE_FRACTION = 0.45  # of the grid's rate: slower IMU or chassis streams are refused
+KMH_PER_MS = 3.6
+_KMH_RATIO = (3.0, 4.3)  # a speed column this many times its reference reads km/h
+_MOVING_SPEED = 1.0  # m/s: reference speeds above it are the moving part of the drive
+_MIN_MOVING = 10  # samples, fewer make no conclusion
+_LATENCY_CLIP = (0.0, float(LATENCY_SEARCH[-1]))  # s, an estimate is clipped to this
+_MIN_LATENCY_FIXES = 10  # fixes inside the truth needed to estimate the latency
+_MIN_LATENCY_SPREAD = 0.05  # m of RMS change over the search: flatter is no estimate
 
 _TIME_FORMAT = "%.17g"  # float64 times, exact
 _VALUE_FORMAT = "%.9g"  # float32 values, exact
 _INT_FORMAT = "%d"
 
-# (file, column) -> (limit on |value|, unit, what exceeding it suggests)
+# (stream, column) -> (limit on |value|, unit, what exceeding it suggests)
 _RANGES = {
-    **{("imu.csv", c): (MAX_ACCEL, "m/s^2", "not m/s^2") for c in ("ax", "ay", "az")},
-    **{("imu.csv", c): (MAX_RATE, "rad/s", "deg/s") for c in ("gx", "gy", "gz")},
+    **{("imu", c): (MAX_ACCEL, "m/s^2", "not m/s^2") for c in ("ax", "ay", "az")},
+    **{("imu", c): (MAX_RATE, "rad/s", "deg/s") for c in ("gx", "gy", "gz")},
     **{
-        ("chassis.csv", c): (MAX_SPEED, "m/s", "km/h")
+        ("chassis", c): (MAX_SPEED, "m/s", "km/h")
         for c in ("speed", "wheel_fl", "wheel_fr", "wheel_rl", "wheel_rr")
     },
-    ("chassis.csv", "steering_wheel_angle"): (MAX_STEERING, "rad", "degrees"),
-    ("chassis.csv", "accel_forward"): (MAX_ACCEL, "m/s^2", "not m/s^2"),
-    ("chassis.csv", "accel_lateral"): (MAX_ACCEL, "m/s^2", "not m/s^2"),
-    ("chassis.csv", "yaw_rate"): (MAX_RATE, "rad/s", "deg/s"),
-    ("gnss.csv", "v"): (MAX_SPEED, "m/s", "km/h"),
-    ("gnss.csv", "psi"): (MAX_ANGLE, "rad", "degrees"),
-    ("gnss.csv", "std_psi"): (MAX_ANGLE, "rad", "degrees"),
-    ("truth.csv", "v"): (MAX_SPEED, "m/s", "km/h"),
-    ("truth.csv", "psi"): (MAX_ANGLE, "rad", "degrees"),
+    ("chassis", "steering_wheel_angle"): (MAX_STEERING, "rad", "degrees"),
+    ("chassis", "accel_forward"): (MAX_ACCEL, "m/s^2", "not m/s^2"),
+    ("chassis", "accel_lateral"): (MAX_ACCEL, "m/s^2", "not m/s^2"),
+    ("chassis", "yaw_rate"): (MAX_RATE, "rad/s", "deg/s"),
+    ("gnss", "v"): (MAX_SPEED, "m/s", "km/h"),
+    ("gnss", "psi"): (MAX_ANGLE, "rad", "degrees"),
+    ("gnss", "std_psi"): (MAX_ANGLE, "rad", "degrees"),
+    ("truth", "v"): (MAX_SPEED, "m/s", "km/h"),
+    ("truth", "psi"): (MAX_ANGLE, "rad", "degrees"),
 }
 
 
 class LogMeta(NamedTuple):
-    """The contents of ``meta.json`` (see the module docstring)."""
+    """The contents of ``meta.json`` (see the module docstring).
+
+    Attributes:
+      origin: the ENU origin ``{"lat_deg", "lon_deg", "alt_m"}``, or None.
+      rate_hz: the prediction rate, Hz.
+      predictions_per_update: R of a log already on a grid, or None.
+      t_initial: the initial state's time, s, or None.
+      gnss_latency_s: every fix's age at its time, s, or None where not given.
+    """
 
     origin: dict | None
     rate_hz: float
     predictions_per_update: int | None
     t_initial: float | None
+    gnss_latency_s: float | None = None
+
+
+class LogInfo(NamedTuple):
+    """What :func:`read_log` found besides the drive.
+
+    Attributes:
+      meta: the log's :class:`LogMeta`.
+      files: stream name ("imu", "chassis", "gnss", "truth") to the file read.
+      latency_source: where ``gnss.latency`` came from: "column" (the gnss table's
+        ``latency``), "meta" (``gnss_latency_s``), "estimated" (from the truth) or
+        "unknown" (taken as 0).
+      gnss_latency_s: the latency used on every epoch, s; NaN for a per-row column.
+      t_initial: clock time of the initial state, s.
+      step_times: ``[T]`` clock time of each prediction step, s.
+      epoch_times: ``[N]`` clock time of each epoch (the fixes' stamps), s.
+      predictions_per_update: R.
+    """
+
+    meta: LogMeta
+    files: dict[str, Path]
+    latency_source: str
+    gnss_latency_s: float
+    t_initial: float
+    step_times: np.ndarray
+    epoch_times: np.ndarray
+    predictions_per_update: int
+
+
+class LogDrive(NamedTuple):
+    """A drive read from an open-format log and the reader's :class:`LogInfo`."""
+
+    drive: Drive
+    info: LogInfo
+
+
+def _pyarrow(file: Path, action: str = "reading"):
+    """(pyarrow, pyarrow.parquet), or an ImportError saying how to install them."""
+    try:
+        import pyarrow
+        import pyarrow.parquet
+    except ImportError as error:
+        raise ImportError(
+            f"{file}: {action} Parquet needs pyarrow, which is not installed; install the "
+            f'optional extra with pip install -e ".[parquet]" (or pip install pyarrow), or '
+            f"use CSV"
+        ) from error
+    return pyarrow, pyarrow.parquet
 
 
 def write_drive(
@@ -162,65 +275,80 @@ def write_drive(
     path: str | os.PathLike,
     origin: dict | None = None,
     t_initial: float = 0.0,
+    file_format: str = "csv",
 ) -> Path:
     """Write one (unbatched) drive as a log directory that :func:`read_drive` reads back.
 
+    The fix latency goes into meta.json's ``gnss_latency_s`` when it is one value on every
+    epoch, else into the gnss table's ``latency`` column. A drive whose truth and initial
+    state are all NaN (read from a log without truth) is written without a truth table.
+
     Args:
       drive: a drive with ``T`` steps and ``N`` epochs (no leading batch axes).
-      path: the directory, created if needed; existing files of the log are replaced.
+      path: the directory, created if needed; existing files of the log are replaced
+        (including the other format's twin of each table).
       origin: the ENU origin, ``{"lat_deg", "lon_deg", "alt_m"}``, or None.
       t_initial: clock time of the initial state, s; step k is at t_initial + sum(dt[:k+1]).
+      file_format: "csv" or "parquet" (needs pyarrow: ``pip install -e ".[parquet]"``).
 
     Returns:
       The directory's path.
     """
+    if file_format not in FILE_FORMATS:
+        raise ValueError(f"file_format: expected one of {FILE_FORMATS}, got {file_format!r}")
     frames = SensorFrames(*(np.asarray(a) for a in drive.frames))
     gnss = GnssEpochs(*(np.asarray(a) for a in drive.gnss))
     if frames.dt.ndim != 1:
         raise ValueError(f"drive: expected one unbatched drive, got dt of shape {frames.dt.shape}")
     r = predictions_per_update(drive)
-    times = t_initial + np.cumsum(frames.dt.astype(np.float64))
+    latency = gnss.latency.astype(np.float64)
+    refuse_first("drive.gnss.latency", ~((latency >= 0) & (latency <= MAX_LATENCY)), latency,
+                 f"a fix age in [0, {MAX_LATENCY}] s")
+    one_latency = bool(latency.size) and bool(np.all(latency == latency[0]))
     out = Path(path)
+    if file_format == "parquet":
+        pa, pq = _pyarrow(out, "writing")
     out.mkdir(parents=True, exist_ok=True)
+    times = t_initial + np.cumsum(frames.dt.astype(np.float64))
 
-    def write(name, columns, table, formats):
-        np.savetxt(
-            out / name, table, fmt=formats, delimiter=",", header=",".join(columns), comments=""
-        )
+    def write(stream, columns, arrays):
+        other = "parquet" if file_format == "csv" else "csv"
+        (out / f"{stream}.{other}").unlink(missing_ok=True)
+        file = out / f"{stream}.{file_format}"
+        if file_format == "parquet":
+            kinds = {c: np.int32 if c in _INT_COLUMNS else np.float32 for c in columns}
+            kinds["t"] = np.float64
+            pq.write_table(
+                pa.table({c: np.asarray(a).astype(kinds[c]) for c, a in zip(columns, arrays,
+                                                                             strict=True)}),
+                file,
+            )
+            return
+        formats = [_TIME_FORMAT if c == "t" else _INT_FORMAT if c in _INT_COLUMNS
+                   else _VALUE_FORMAT for c in columns]
+        np.savetxt(file, np.column_stack(arrays), fmt=formats, delimiter=",",
+                   header=",".join(columns), comments="")
 
-    floats = lambda k: [_TIME_FORMAT] + [_VALUE_FORMAT] * k
-    write("imu.csv", IMU_COLUMNS, np.column_stack([times, frames.imu]), floats(len(IMU_CHANNELS)))
-    write(
-        "chassis.csv",
-        CHASSIS_COLUMNS,
-        np.column_stack([times, frames.chassis]),
-        floats(len(CHASSIS_CHANNELS)),
-    )
-    gnss_table = np.column_stack(
-        [
-            times[r - 1 :: r],
-            gnss.z,
-            gnss.std,
-            gnss.num_satellites,
-            gnss.dop,
-            gnss.solution_type,
-            gnss.available,
-            np.asarray(drive.environment),
-        ]
-    )
-    write(
-        "gnss.csv",
-        GNSS_COLUMNS + GNSS_OPTIONAL_COLUMNS,
-        gnss_table,
-        floats(10) + [_INT_FORMAT] * 3,
-    )
+    write("imu", IMU_COLUMNS, [times, *frames.imu.T])
+    write("chassis", CHASSIS_COLUMNS, [times, *frames.chassis.T])
+    gnss_columns = GNSS_COLUMNS + GNSS_OPTIONAL_COLUMNS[: 2 if one_latency else 3]
+    gnss_arrays = [
+        times[r - 1 :: r],
+        *gnss.z.T,
+        *gnss.std.T,
+        gnss.num_satellites,
+        gnss.dop,
+        gnss.solution_type,
+        gnss.available,
+        np.asarray(drive.environment),
+    ] + ([] if one_latency else [gnss.latency])
+    write("gnss", gnss_columns, gnss_arrays)
     truth = np.concatenate([np.asarray(drive.initial_state)[None], np.asarray(drive.truth)])
-    write(
-        "truth.csv",
-        TRUTH_COLUMNS,
-        np.column_stack([np.concatenate([[t_initial], times]), truth]),
-        floats(len(STATE_NAMES)),
-    )
+    if np.all(np.isnan(truth)):
+        for kind in FILE_FORMATS:
+            (out / f"truth.{kind}").unlink(missing_ok=True)
+    else:
+        write("truth", TRUTH_COLUMNS, [np.concatenate([[t_initial], times]), *truth.T])
     meta = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
@@ -230,6 +358,7 @@ def write_drive(
         "rate_hz": float(1.0 / np.median(frames.dt)),
         "predictions_per_update": r,
         "t_initial": float(t_initial),
+        "gnss_latency_s": float(latency[0]) if one_latency else None,
     }
     (out / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
     return out
@@ -244,6 +373,8 @@ def read_meta(path: str | os.PathLike) -> LogMeta:
         meta = json.loads(file.read_text())
     except json.JSONDecodeError as error:
         raise ValueError(f"{file}: not valid JSON ({error})") from error
+    if not isinstance(meta, dict):
+        raise ValueError(f"{file}: expected a JSON object, got {type(meta).__name__}")
     if meta.get("format") != FORMAT_NAME or meta.get("version") != FORMAT_VERSION:
         raise ValueError(
             f"{file}: expected format {FORMAT_NAME!r} version {FORMAT_VERSION}, got "
@@ -251,26 +382,111 @@ def read_meta(path: str | os.PathLike) -> LogMeta:
         )
     r = meta.get("predictions_per_update")
     t_initial = meta.get("t_initial")
+    latency = meta.get("gnss_latency_s")
+    if latency is not None:
+        number = isinstance(latency, int | float) and not isinstance(latency, bool)
+        if not number or not 0.0 <= latency <= MAX_LATENCY:
+            raise ValueError(
+                f"{file}: gnss_latency_s: expected a fix age in [0, {MAX_LATENCY:g}] s or null, "
+                f"got {latency!r} (milliseconds, or a clock offset?)"
+            )
     return LogMeta(
         origin=meta.get("origin"),
         rate_hz=float(meta.get("rate_hz") or DEFAULT_RATE_HZ),
         predictions_per_update=None if r is None else int(r),
         t_initial=None if t_initial is None else float(t_initial),
+        gnss_latency_s=None if latency is None else float(latency),
     )
 
 
+def _stream_file(folder: Path, stream: str, required: bool) -> Path | None:
+    """The stream's table, ``<stream>.csv`` or ``<stream>.parquet`` (not both)."""
+    found = [folder / f"{stream}.{kind}" for kind in FILE_FORMATS]
+    found = [f for f in found if f.is_file()]
+    if len(found) > 1:
+        raise ValueError(
+            f"{found[0]} and {found[1]}: both exist; a {FORMAT_NAME} log holds one table per "
+            f"stream (remove one)"
+        )
+    if not found and required:
+        raise FileNotFoundError(
+            f"{folder / (stream + '.csv')}: missing; a {FORMAT_NAME} log needs {stream}.csv "
+            f"(or {stream}.parquet)"
+        )
+    return found[0] if found else None
+
+
+def _load_csv(file: Path, wanted: tuple[str, ...]) -> tuple[list[str], dict[str, np.ndarray]]:
+    """(header, wanted columns present in it as float64); empty cells are NaN."""
+    lines = file.read_text().splitlines()
+    header = [c.strip() for c in lines[0].split(",")] if lines else []
+    rows = [line for line in lines[1:] if line.strip()]
+    if not rows:
+        raise ValueError(f"{file}: expected at least one row, got none")
+    index = {c: header.index(c) for c in wanted if c in header}
+    try:  # fast path: a clean table of numbers
+        data = np.loadtxt(rows, delimiter=",", ndmin=2, dtype=np.float64)
+        if data.shape[1] == len(header):
+            return header, {c: data[:, i] for c, i in index.items()}
+    except ValueError:
+        pass
+    # Slow path: empty cells, text in ignored columns, or an error to locate.
+    columns = {c: np.empty(len(rows)) for c in index}
+    for k, line in enumerate(rows):
+        cells = line.split(",")
+        if len(cells) != len(header):
+            raise ValueError(
+                f"{file}: expected {len(header)} values per row (the header), got "
+                f"{len(cells)} at data row {k + 1}"
+            )
+        for c, i in index.items():
+            cell = cells[i].strip()
+            try:
+                columns[c][k] = float(cell) if cell else np.nan
+            except ValueError:
+                raise ValueError(
+                    f"{file}: column {c}: expected a number (not a table of numbers), got "
+                    f"{cell!r} at data row {k + 1}"
+                ) from None
+    return header, columns
+
+
+def _load_parquet(file: Path, wanted: tuple[str, ...]) -> tuple[list[str], dict[str, np.ndarray]]:
+    """(column names, wanted columns present as float64); nulls are NaN."""
+    pa, pq = _pyarrow(file)
+    try:
+        header = list(pq.read_schema(file).names)
+        present = [c for c in wanted if c in header]
+        table = pq.read_table(file, columns=present)
+    except (pa.ArrowException, OSError) as error:
+        raise ValueError(f"{file}: not a readable Parquet file ({error})") from error
+    if table.num_rows == 0:
+        raise ValueError(f"{file}: expected at least one row, got none")
+    columns = {}
+    for c in present:
+        column = table.column(c)
+        try:
+            values = column.cast(pa.float64())
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as error:
+            raise ValueError(
+                f"{file}: column {c}: expected numbers, got Parquet type {column.type}"
+            ) from error
+        columns[c] = np.asarray(values.fill_null(np.nan).to_numpy(), np.float64)
+    return header, columns
+
+
 def _read_table(
-    folder: Path,
-    name: str,
+    file: Path,
+    stream: str,
     columns: tuple[str, ...],
     finite: tuple[str, ...],
     optional: tuple[str, ...] = (),
 ) -> dict[str, np.ndarray]:
-    """Columns of one CSV by name, validated.
+    """Columns of one table by name, validated.
 
     Args:
-      folder: the log directory.
-      name: the file's name.
+      file: the table, CSV or Parquet.
+      stream: its stream ("imu", "chassis", "gnss", "truth"), for the physical ranges.
       columns: the columns it must have.
       finite: those of them that must be finite (the others may be NaN, never inf).
       optional: columns read where present.
@@ -278,25 +494,11 @@ def _read_table(
     Returns:
       Column name to ``[rows]`` float64 values.
     """
-    file = folder / name
-    if not file.is_file():
-        raise FileNotFoundError(f"{file}: missing; a {FORMAT_NAME} log needs {name}")
-    with file.open() as f:
-        header = [c.strip() for c in f.readline().strip().split(",")]
+    load = _load_parquet if file.suffix == ".parquet" else _load_csv
+    header, table = load(file, columns + optional)
     missing = [c for c in columns if c not in header]
     if missing:
         raise ValueError(f"{file}: missing column(s) {', '.join(missing)}; header is {header}")
-    try:
-        data = np.loadtxt(file, delimiter=",", skiprows=1, ndmin=2, dtype=np.float64)
-    except ValueError as error:
-        raise ValueError(f"{file}: not a table of numbers ({error})") from error
-    if data.shape[0] == 0:
-        raise ValueError(f"{file}: expected at least one row, got none")
-    if data.shape[1] != len(header):
-        raise ValueError(
-            f"{file}: expected {len(header)} values per row (the header), got {data.shape[1]}"
-        )
-    table = {c: data[:, header.index(c)] for c in header if c in columns + optional}
     for column, values in table.items():
         bad = ~np.isfinite(values) if column in finite else np.isinf(values)
         if np.any(bad):
@@ -305,7 +507,7 @@ def _read_table(
                 f"{file}: column {column}: expected finite values, got {values[row]} at data "
                 f"row {row + 1}"
             )
-        limit = _RANGES.get((name, column))
+        limit = _RANGES.get((stream, column))
         if limit is not None:
             bound, unit, hint = limit
             over = np.abs(values) > bound
@@ -326,7 +528,11 @@ def _read_table(
 
 
 def _check_gnss(file: Path, table: dict[str, np.ndarray]) -> np.ndarray:
-    """Availability of each GNSS row, after checking positions and labels."""
+    """Availability of each GNSS row, after checking positions and labels.
+
+    NaN ``solution_type`` and ``environment`` cells become -1 (not reported) in ``table``;
+    an available row without a finite x or y is turned into a row with no message.
+    """
     available = table.get("available", np.ones_like(table["t"]))
     if not np.all((available == 0) | (available == 1)):
         row = int(np.argmax((available != 0) & (available != 1)))
@@ -339,11 +545,14 @@ def _check_gnss(file: Path, table: dict[str, np.ndarray]) -> np.ndarray:
         ("environment", [int(e) for e in Environment]),
     )
     for column, allowed in checks:
-        if column in table and not np.all(np.isin(table[column], allowed)):
+        if column not in table:
+            continue
+        table[column] = np.where(np.isnan(table[column]), -1.0, table[column])
+        if not np.all(np.isin(table[column], allowed)):
             row = int(np.argmax(~np.isin(table[column], allowed)))
             raise ValueError(
-                f"{file}: column {column}: expected one of {allowed}, got {table[column][row]} "
-                f"at data row {row + 1}"
+                f"{file}: column {column}: expected one of {allowed} (or nan: not reported), "
+                f"got {table[column][row]} at data row {row + 1}"
             )
     for column in ("std_x", "std_y", "std_v", "std_psi", "num_satellites", "dop"):
         if np.any(table[column] < 0):
@@ -352,7 +561,136 @@ def _check_gnss(file: Path, table: dict[str, np.ndarray]) -> np.ndarray:
                 f"{file}: column {column}: expected >= 0 or nan, got {table[column][row]} at "
                 f"data row {row + 1}"
             )
+    no_x, no_y = np.isnan(table["x"]), np.isnan(table["y"])
+    lost = available & (no_x | no_y)
+    if np.any(lost):
+        row = int(np.argmax(lost))
+        warnings.warn(
+            f"{file}: {int(lost.sum())} available fix(es) have no position; they are treated "
+            f"as missing epochs (available = 0); the first: column {'x' if no_x[row] else 'y'} "
+            f"is nan at data row {row + 1}",
+            InputWarning,
+            stacklevel=3,
+        )
+        available = available & ~lost
     return available
+
+
+def _check_rate(file: Path, t: np.ndarray, grid_rate: float) -> None:
+    """Refuse an IMU or chassis stream far slower than the prediction grid's rate, Hz."""
+    if t.size < 2:
+        return
+    interval = float(np.median(np.diff(t)))
+    rate = 1.0 / interval
+    if rate < MIN_RATE_FRACTION * grid_rate:
+        raise ValueError(
+            f"{file}: column t: expected samples at {MIN_RATE_FRACTION * grid_rate:.3g} Hz or "
+            f"more ({MIN_RATE_FRACTION:g} of the {grid_rate:.3g} Hz prediction grid), got "
+            f"{rate:.3g} Hz (median interval {1e3 * interval:.4g} ms): interpolating it "
+            f"onto the grid would invent the motion between samples (resample it upstream, "
+            f"or set rate_hz in meta.json to a rate the streams support)"
+        )
+
+
+def _speed_ratio(t, values, ref_t, ref) -> tuple[float, int] | None:
+    """Median of |values| / |ref| over the moving reference samples (|ref| above
+    ``_MOVING_SPEED``), values interpolated at the reference's times; None if too few."""
+    if not np.all(np.isfinite(values)):
+        return None
+    ok = np.isfinite(ref) & (ref_t >= t[0]) & (ref_t <= t[-1]) & (np.abs(ref) > _MOVING_SPEED)
+    if ok.sum() < _MIN_MOVING:
+        return None
+    column = np.interp(ref_t[ok], t, values)
+    return float(np.median(np.abs(column) / np.abs(ref[ok]))), int(ok.sum())
+
+
+def _check_speed_units(chassis_file: Path, t, chassis: np.ndarray, references) -> None:
+    """Refuse a chassis speed (or wheel speed) that reads about 3.6 times its references.
+
+    Args:
+      chassis_file: the chassis table, for the message.
+      t: ``[K]`` chassis times, s.
+      chassis: ``[K, 10]`` chassis samples (NaN repaired; all-NaN columns absent).
+      references: (description, times, speeds) of independent speeds in m/s.
+    """
+    wheels = chassis[:, CHASSIS_WHEELS]
+    wheel_names = CHASSIS_CHANNELS[CHASSIS_WHEELS]
+    checks = [(CHASSIS_SPEED, [(f"wheel speeds ({', '.join(wheel_names)})", t,
+                                wheels.mean(axis=1))])]
+    checks += [(i, [("chassis speed (speed)", t, chassis[:, CHASSIS_SPEED])])
+               for i in range(CHASSIS_WHEELS.start, CHASSIS_WHEELS.stop)]
+    low, high = _KMH_RATIO
+    for channel, own in checks:
+        for name, ref_t, ref in [*references, *own]:
+            found = _speed_ratio(t, chassis[:, channel], ref_t, ref)
+            if found is not None and low <= found[0] <= high:
+                raise ValueError(
+                    f"{chassis_file}: column {CHASSIS_CHANNELS[channel]}: expected m/s, got "
+                    f"{found[0]:.2f} times the {name} over the moving part of the drive "
+                    f"({found[1]} samples above {_MOVING_SPEED:g} m/s); are the units km/h "
+                    f"({KMH_PER_MS} times m/s)?"
+                )
+
+
+def _latency(meta: LogMeta, folder: Path, files: dict, gnss: dict, available: np.ndarray,
+             truth: dict | None) -> tuple[np.ndarray, str, float]:
+    """Per-row fix latency, its source and its one value (NaN for a column); see the
+    module docstring."""
+    gnss_file, meta_file = files["gnss"], folder / "meta.json"
+    rows = gnss["t"].size
+    column = gnss.get("latency")
+    if column is not None:
+        if meta.gnss_latency_s is not None:
+            raise ValueError(
+                f"{gnss_file}: column latency: {meta_file} also gives gnss_latency_s; give the "
+                f"latency in one place"
+            )
+        bad = ~((column >= 0) & (column <= MAX_LATENCY)) & ~(np.isnan(column) & ~available)
+        if np.any(bad):
+            row = int(np.argmax(bad))
+            raise ValueError(
+                f"{gnss_file}: column latency: expected a fix age in [0, {MAX_LATENCY:g}] s "
+                f"(nan only where available is 0), got {column[row]} at data row {row + 1} "
+                f"(milliseconds, or a clock offset?)"
+            )
+        fill = float(np.median(column[available])) if available.any() else 0.0
+        return np.where(np.isnan(column), fill, column), "column", float("nan")
+    if meta.gnss_latency_s is not None:
+        return np.full(rows, meta.gnss_latency_s), "meta", meta.gnss_latency_s
+    not_given = (f"{meta_file} has no gnss_latency_s and {gnss_file.name} no latency "
+                 f"column")
+    if truth is not None:
+        ok = available
+        fix_en = np.column_stack([gnss["x"][ok], gnss["y"][ok]])
+        truth_en = np.column_stack([truth["x"], truth["y"]])
+        errors = fix_rms(gnss["t"][ok], fix_en, truth["t"], truth_en, LATENCY_SEARCH)
+        inside = np.sum((gnss["t"][ok] >= truth["t"][0]) & (gnss["t"][ok] <= truth["t"][-1]))
+        spread = np.nanmax(errors) - np.nanmin(errors) if np.any(np.isfinite(errors)) else 0.0
+        if inside >= _MIN_LATENCY_FIXES and spread >= _MIN_LATENCY_SPREAD:
+            estimate = estimate_latency(gnss["t"][ok], fix_en, truth["t"], truth_en)
+            if np.isfinite(estimate):
+                value = float(np.clip(estimate, *_LATENCY_CLIP))
+                note = "" if value == estimate else f", clipped from {estimate:.3f} s"
+                edge = LATENCY_SEARCH[[1, -2]]
+                if not edge[0] < estimate < edge[1]:
+                    note += (f"; the best shift is at the edge of the search range "
+                             f"[{LATENCY_SEARCH[0]:g}, {LATENCY_SEARCH[-1]:g}] s, so the "
+                             f"fixes or the truth may be off in time")
+                warnings.warn(
+                    f"{gnss_file}: fix latency estimated from {files['truth'].name} as "
+                    f"{value:.3f} s{note}, used on every epoch ({not_given}; set "
+                    f"gnss_latency_s in meta.json to give it)",
+                    InputWarning, stacklevel=3,
+                )
+                return np.full(rows, value), "estimated", value
+        why = (f"it cannot be estimated from {files['truth'].name}: {inside} fixes inside it, "
+               f"the fix-to-truth RMS changes by {spread:.3g} m over the shifts tried")
+    else:
+        why = "there is no truth to estimate it from"
+    warnings.warn(f"{gnss_file}: fix latency unknown ({not_given}, and {why}); it is taken "
+                  f"as 0 s (set gnss_latency_s in meta.json to give it)",
+                  InputWarning, stacklevel=3)
+    return np.zeros(rows), "unknown", 0.0
 
 
 def _aligned_grid(meta: LogMeta, imu_t, chassis_t, gnss_t) -> Grid | None:
@@ -377,31 +715,40 @@ def _aligned_grid(meta: LogMeta, imu_t, chassis_t, gnss_t) -> Grid | None:
     return Grid(imu_t, meta.t_initial, epoch_times, fix_index, r)
 
 
-def read_drive(path: str | os.PathLike) -> Drive:
-    """Read and validate a log directory (see the module docstring) into a :class:`Drive`.
+def read_log(path: str | os.PathLike) -> LogDrive:
+    """Read and validate a log directory (see the module docstring).
 
     Args:
       path: the log directory.
 
     Returns:
-      The drive on the log's own grid or resampled onto a ``rate_hz`` grid with epochs at
-      the GNSS rows' times.
+      :class:`LogDrive`: the drive, on the log's own grid or resampled onto a ``rate_hz``
+      grid with epochs at the GNSS rows' times, and its :class:`LogInfo`.
 
     Raises:
       FileNotFoundError: a required file is missing.
+      ImportError: a table is Parquet and pyarrow is not installed.
       ValueError: a column is missing or a value fails validation (the message says which
         file, column and row, and what was expected).
+
+    Warns:
+      InputWarning: for each repair (see the module docstring) and for a fix latency that
+        was estimated or is unknown.
     """
     folder = Path(path)
     meta = read_meta(folder)
-    imu = _read_table(folder, "imu.csv", IMU_COLUMNS, ("t",))
-    chassis = _read_table(folder, "chassis.csv", CHASSIS_COLUMNS, ("t",))
-    gnss = _read_table(
-        folder, "gnss.csv", GNSS_COLUMNS, ("t", "solution_type"), GNSS_OPTIONAL_COLUMNS
-    )
-    has_truth = (folder / "truth.csv").is_file()
-    truth = _read_table(folder, "truth.csv", TRUTH_COLUMNS, TRUTH_COLUMNS) if has_truth else None
-    available = _check_gnss(folder / "gnss.csv", gnss)
+    files = {s: _stream_file(folder, s, required=s != "truth")
+             for s in ("imu", "chassis", "gnss", "truth")}
+    if files["truth"] is None:
+        del files["truth"]
+    imu = _read_table(files["imu"], "imu", IMU_COLUMNS, ("t",))
+    chassis = _read_table(files["chassis"], "chassis", CHASSIS_COLUMNS, ("t",))
+    gnss = _read_table(files["gnss"], "gnss", GNSS_COLUMNS, ("t",), GNSS_OPTIONAL_COLUMNS)
+    truth = (_read_table(files["truth"], "truth", TRUTH_COLUMNS, TRUTH_COLUMNS)
+             if "truth" in files else None)
+    available = _check_gnss(files["gnss"], gnss)
+    latency, latency_source, latency_value = _latency(meta, folder, files, gnss, available,
+                                                      truth)
 
     grid = _aligned_grid(meta, imu["t"], chassis["t"], gnss["t"])
     if grid is None:
@@ -409,23 +756,35 @@ def read_drive(path: str | os.PathLike) -> Drive:
         t_lo = max(t[0] for t in streams)
         t_hi = min(t[-1] for t in streams)
         grid = make_grid(gnss["t"], t_lo, t_hi, rate_hz=meta.rate_hz)
+        grid_rate = meta.rate_hz
+    else:  # the log's own grid: its own rate
+        grid_rate = 1.0 / float(np.median(np.diff(np.concatenate([[grid.initial_time],
+                                                                  grid.step_times]))))
+    _check_rate(files["imu"], imu["t"], grid_rate)
+    _check_rate(files["chassis"], chassis["t"], grid_rate)
 
     steps = grid.step_times
     imu_samples = fill_missing(
         imu["t"], np.column_stack([imu[c] for c in IMU_CHANNELS]), IMU_CHANNELS,
-        str(folder / "imu.csv"),
+        str(files["imu"]),
     )
     empty = ~np.isfinite(imu_samples).any(axis=0)
     if empty.any():
-        raise ValueError(f"{folder / 'imu.csv'}: column {IMU_CHANNELS[int(np.argmax(empty))]}: "
+        raise ValueError(f"{files['imu']}: column {IMU_CHANNELS[int(np.argmax(empty))]}: "
                          f"expected at least one finite sample, got none")
     chassis_samples = fill_missing(
         chassis["t"], np.column_stack([chassis[c] for c in CHASSIS_CHANNELS]), CHASSIS_CHANNELS,
-        str(folder / "chassis.csv"),
+        str(files["chassis"]),
     )
+    references = [(f"GNSS speed ({files['gnss'].name} column v)", gnss["t"][available],
+                   gnss["v"][available])]
+    if truth is not None:
+        references.append((f"truth speed ({files['truth'].name} column v)", truth["t"],
+                           truth["v"]))
+    _check_speed_units(files["chassis"], chassis["t"], chassis_samples, references)
     imu_values = resample(steps, imu["t"], imu_samples)
     chassis_values = derive_missing_chassis(
-        imu_values, resample(steps, chassis["t"], chassis_samples), str(folder / "chassis.csv")
+        imu_values, resample(steps, chassis["t"], chassis_samples), str(files["chassis"])
     )
     if truth is not None:
         truth_state = np.column_stack([truth[c] for c in STATE_NAMES])
@@ -442,8 +801,25 @@ def read_drive(path: str | os.PathLike) -> Drive:
         solution_type=gnss["solution_type"].astype(np.int64),
         environment=gnss.get("environment", np.full(m, Environment.UNKNOWN)).astype(np.int64),
         available=available,
+        latency=latency,
     )
-    return validate_drive(assemble_drive(grid, imu_values, chassis_values, table, truth_values))
+    drive = validate_drive(assemble_drive(grid, imu_values, chassis_values, table, truth_values))
+    info = LogInfo(
+        meta=meta,
+        files=files,
+        latency_source=latency_source,
+        gnss_latency_s=latency_value,
+        t_initial=grid.initial_time,
+        step_times=grid.step_times,
+        epoch_times=grid.epoch_times,
+        predictions_per_update=grid.predictions_per_update,
+    )
+    return LogDrive(drive, info)
+
+
+def read_drive(path: str | os.PathLike) -> Drive:
+    """:func:`read_log`'s drive (see it and the module docstring)."""
+    return read_log(path).drive
 
 
 def derive_missing_chassis(imu: np.ndarray, chassis: np.ndarray, source: str) -> np.ndarray:

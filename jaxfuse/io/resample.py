@@ -8,12 +8,22 @@ The grid is built from the GNSS fix times, so that each epoch sits exactly at it
 time (no interpolation of a measurement): consecutive epochs are ``R`` prediction steps
 apart with ``R = round(period * rate_hz)`` and the ``R`` steps of a cycle split it evenly.
 With regular fix times the grid is uniform (10 ms for 10 Hz fixes and a 100 Hz grid);
-where fix times jitter, ``dt`` follows them (the schema makes ``dt`` data). A gap of about
-``k`` periods between fixes becomes ``k - 1`` epochs with ``available = False``; a fix
-less than half a period after the previous one is dropped. Epoch ``n`` is the last step
-of cycle ``n``, step ``(n + 1) * R - 1``, and the initial state is at the start of cycle 0.
-IMU, chassis and truth are linearly interpolated onto the step times (headings unwrapped
-first); the grid is trimmed to the window where every stream exists.
+where fix times jitter, ``dt`` follows them (the schema makes ``dt`` data). A gap between
+fixes spans ``k`` periods, ``k`` the gap's length in periods rounded half up with a
+tolerance of :data:`GAP_TOLERANCE` periods (so a gap of 1.5 periods, give or take float
+noise, is always 2: two cycles, the first an epoch with ``available = False``, with steps
+of 0.75 nominal); it becomes ``k - 1`` epochs with ``available = False``, and a fix
+with ``k = 0`` (less than half a period after the previous one) is dropped. Epoch ``n``
+is the last step of cycle ``n``, step ``(n + 1) * R - 1``, and the initial state is at
+the start of cycle 0. IMU, chassis and truth are linearly interpolated onto the step
+times (headings unwrapped first); the grid is trimmed to the window where every stream
+exists.
+
+Latency. A fix's age at its stamp is data (``GnssTable.latency``, carried to
+``GnssEpochs.latency``). Where a log does not say it, :func:`estimate_latency` finds it
+from the truth: the shift s (a 5 ms grid search over :data:`LATENCY_SEARCH`, refined by a
+parabola through the best three) minimising the RMS horizontal distance between the fixes
+and the truth interpolated at (fix time - s). Both readers use it.
 """
 
 from __future__ import annotations
@@ -36,6 +46,8 @@ from jaxfuse.schema import (
 )
 
 DEFAULT_RATE_HZ = 100.0
+GAP_TOLERANCE = 1e-3  # periods: a gap this close below a half-integer count rounds up
+LATENCY_SEARCH = np.arange(-0.1, 0.4 + 1e-9, 0.005)  # s, shifts tried by estimate_latency
 
 
 class Grid(NamedTuple):
@@ -69,6 +81,8 @@ class GnssTable(NamedTuple):
       environment: ``[M]`` int, an :class:`Environment`.
       available: ``[M]`` bool, False for a row that stands for an epoch with no message
         (its values are kept as they are, as the schema allows any value there).
+      latency: ``[M]`` the fix's age at its time ``t``, s (0 where the time is already the
+        measurement time), in [0, :data:`~jaxfuse.schema.MAX_LATENCY`].
     """
 
     t: np.ndarray
@@ -79,6 +93,7 @@ class GnssTable(NamedTuple):
     solution_type: np.ndarray
     environment: np.ndarray
     available: np.ndarray
+    latency: np.ndarray
 
 
 def wrap_angle(angle) -> np.ndarray:
@@ -116,10 +131,10 @@ def make_grid(
         period = float(np.median(gaps))
     r = max(1, round(period * rate_hz))
 
-    keep = np.concatenate([[True], gaps >= 0.5 * period])
+    keep = np.concatenate([[True], gap_periods(gaps, period) >= 1])
     kept = np.flatnonzero(keep)
     times = fix_times[kept]
-    slots = np.concatenate([[0], np.cumsum(np.maximum(np.rint(np.diff(times) / period), 1))])
+    slots = np.concatenate([[0], np.cumsum(np.maximum(gap_periods(np.diff(times), period), 1))])
     slots = slots.astype(np.int64)
     slot_times = np.interp(np.arange(slots[-1] + 1), slots, times)
     slot_fix = np.full(slot_times.size, -1, np.int64)
@@ -143,6 +158,14 @@ def make_grid(
         fix_index=slot_fix[first : last + 1],
         predictions_per_update=r,
     )
+
+
+def gap_periods(gaps, period: float) -> np.ndarray:
+    """How many GNSS periods each gap between fixes spans: its length in periods rounded
+    half up, with a tolerance of :data:`GAP_TOLERANCE` periods so that float noise around a
+    half-integer (1.5 periods +- 1e-12) cannot flip the count. ``[K]`` int64."""
+    ratio = np.asarray(gaps, np.float64) / period
+    return np.floor(ratio + 0.5 + GAP_TOLERANCE).astype(np.int64)
 
 
 def decimate_grid(grid: Grid, factor: int) -> Grid:
@@ -208,6 +231,51 @@ def resample_truth(grid: Grid, t, state) -> np.ndarray:
     )
 
 
+def fix_rms(fix_t, fix_en, truth_t, truth_en, shifts) -> np.ndarray:
+    """RMS horizontal distance, m, of fixes to the truth at (fix time - shift), per shift.
+
+    Args:
+      fix_t: ``[M]`` fix times, s.
+      fix_en: ``[M, 2]`` fix east, north, m.
+      truth_t: ``[K]`` truth times, s, increasing.
+      truth_en: ``[K, 2]`` truth east, north, m.
+      shifts: ``[S]`` shifts, s.
+
+    Returns:
+      ``[S]``; fixes whose shifted time falls outside the truth are left out (NaN where
+      none is left).
+    """
+    fix_t = np.asarray(fix_t, np.float64)
+    fix_en = np.asarray(fix_en, np.float64)
+    truth_t = np.asarray(truth_t, np.float64)
+    truth_en = np.asarray(truth_en, np.float64)
+    t = fix_t[None, :] - np.asarray(shifts, np.float64)[:, None]
+    inside = (t >= truth_t[0]) & (t <= truth_t[-1])
+    east = np.interp(t, truth_t, truth_en[:, 0]) - fix_en[None, :, 0]
+    north = np.interp(t, truth_t, truth_en[:, 1]) - fix_en[None, :, 1]
+    sq = np.where(inside, east**2 + north**2, 0.0)
+    count = inside.sum(1)
+    return np.where(count > 0, np.sqrt(sq.sum(1) / np.maximum(count, 1)), np.nan)
+
+
+def estimate_latency(fix_t, fix_en, truth_t, truth_en, shifts=LATENCY_SEARCH) -> float:
+    """The fix latency, s: the shift in ``shifts`` (evenly spaced) minimising
+    :func:`fix_rms`, refined by a parabola through the best three.
+
+    The result lies within half a search step of ``shifts``' range; one at its edge means
+    the minimum may lie beyond it. NaN where no shift leaves a fix inside the truth.
+    """
+    shifts = np.asarray(shifts, np.float64)
+    errors = fix_rms(fix_t, fix_en, truth_t, truth_en, shifts)
+    if not np.all(np.isfinite(errors)):
+        return float("nan")
+    i = int(np.clip(np.argmin(errors), 1, shifts.size - 2))
+    e0, e1, e2 = errors[i - 1 : i + 2]
+    curvature = e0 - 2 * e1 + e2
+    offset = 0.5 * (e0 - e2) / curvature if curvature > 0 else 0.0
+    return float(shifts[i] + np.clip(offset, -1.0, 1.0) * (shifts[1] - shifts[0]))
+
+
 def fill_missing(times, values, names, source: str) -> np.ndarray:
     """NaN samples of each column, linearly interpolated in time from the nearest finite
     samples (held at the ends); each repaired column is counted in an
@@ -254,7 +322,9 @@ def assemble_drive(grid: Grid, imu, chassis, gnss: GnssTable, truth_with_initial
 
     Returns:
       The drive, float32 (int32 labels, bool availability); epochs without a row have NaN
-      values, UNKNOWN solution type and environment and are not available.
+      values, UNKNOWN solution type and environment, are not available and have the
+      median latency of the available fixes (so a constant latency stays constant; 0
+      where there is none).
     """
     num_steps = grid.step_times.size
     for name, array, width in (("imu", imu, IMU_DIM), ("chassis", chassis, CHASSIS_DIM)):
@@ -274,6 +344,9 @@ def assemble_drive(grid: Grid, imu, chassis, gnss: GnssTable, truth_with_initial
         mask = matched.reshape(matched.shape + (1,) * (out.ndim - 1))
         return np.where(mask, out, fill)
 
+    latency = np.asarray(gnss.latency, np.float64)
+    finite = latency[np.asarray(gnss.available, bool) & np.isfinite(latency)]
+    latency_fill = float(np.median(finite)) if finite.size else 0.0
     dt = np.diff(np.concatenate([[grid.initial_time], grid.step_times]))
     truth = np.asarray(truth_with_initial, np.float64)
     f32 = np.float32
@@ -288,6 +361,7 @@ def assemble_drive(grid: Grid, imu, chassis, gnss: GnssTable, truth_with_initial
             dop=gather(gnss.dop, np.nan).astype(f32),
             solution_type=gather(gnss.solution_type, SolutionType.UNKNOWN).astype(np.int32),
             available=gather(gnss.available, False).astype(bool),
+            latency=gather(latency, latency_fill).astype(f32),
         ),
         truth=truth[1:].astype(f32),
         initial_state=truth[0].astype(f32),

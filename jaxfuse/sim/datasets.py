@@ -6,6 +6,12 @@ is slot ``j % K`` of route ``j // K`` (K = ``segments_per_route``). A segment is
 pure function of (seed, split, j), whatever batch or slice produced it; train and test
 routes never share a seed because the split id is part of it.
 
+Receivers and cars: a route's receiver profile and latency (:func:`route_receiver`) and
+its car (:func:`route_car`) are pure functions of (seed, split, route) too, computed
+without simulating: :func:`segment_receivers` labels segments by profile (for per-receiver
+evaluation), :func:`segment_vehicles` gives their cars and latencies. Training splits never
+hold ``config.gnss.held_out``.
+
 Layout of a route: ``warmup_s`` of driving (so delays, latency and re-acquisition have a
 history), then candidate windows of the split's duration back to back. train_long, test and
 trip keep all K windows; train_short simulates ``candidate_windows`` and keeps
@@ -22,7 +28,9 @@ Cache format (:func:`load_or_generate`): ``<cache_dir>/<split>.npz`` holding one
 "segments", "steps", "epochs", "arrays_sha256"}``. Both are written atomically
 (:func:`jaxfuse.integrity.atomic_write`, npz first), and a cache is used only if both
 config hashes match the config's and the arrays' digest matches the manifest's; a
-truncated, damaged or stale cache is generated again.
+truncated, damaged or stale cache is generated again. The config hash covers the
+simulator's own source (:func:`source_digest`), so any change to the simulator
+invalidates every cache.
 """
 
 from __future__ import annotations
@@ -32,6 +40,7 @@ import json
 import os
 import zipfile
 from collections.abc import Iterator, Sequence
+from pathlib import Path
 from typing import NamedTuple
 
 import ml_collections
@@ -40,11 +49,20 @@ import numpy as np
 from jaxfuse import integrity, schema
 from jaxfuse.schema import Environment, SolutionType
 from jaxfuse.sim import gnss, processes, scenarios, sensors, vehicle
-from jaxfuse.sim.config import SPLITS
+from jaxfuse.sim.config import RECEIVER_PROFILES, SPLITS, TRAIN_SPLITS
 
 SPLIT_IDS = {name: i + 1 for i, name in enumerate(SPLITS)}
-CACHE_FORMAT = "jaxfuse-sim-cache-v1"
-_STREAMS = ("driving", "environment", "road", "imu", "chassis", "gnss", "misc", "selection")
+CACHE_FORMAT = "jaxfuse-sim-cache-v2"  # names the file layout; validity is config_hash's
+# Streams of a route, by spawn index: new ones are appended, so old ones never change.
+_STREAMS = (
+    "driving", "environment", "road", "imu", "chassis", "gnss", "misc", "selection",
+    "receiver", "vehicle", "mix",
+)
+PROFILE_NAMES = RECEIVER_PROFILES  # the default config's receiver profiles
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0  # Weyl step of the receiver assignment
+_SOURCE_ROOT = Path(__file__).resolve().parents[1]  # jaxfuse/
+# The simulator's own source: any change to it invalidates cached splits.
+_SOURCE_GLOBS = ("sim/*.py", "schema.py", "io/logformat.py")
 _MAX_ROUTE_STEPS = 2_000_000  # steps simulated at once (bounds memory to ~1-2 GB)
 
 
@@ -92,12 +110,105 @@ class RouteBatch(NamedTuple):
     route_truth: np.ndarray  # [B, T, 4] truth, psi wrapped
 
 
+def _stream(cfg, split: str, route: int, name: str) -> np.random.Generator:
+    """Route ``route``'s stream ``name``: child ``i`` of SeedSequence([seed, split, route])."""
+    entropy = [cfg.seed, SPLIT_IDS[split], route]
+    return np.random.default_rng(
+        np.random.SeedSequence(entropy, spawn_key=(_STREAMS.index(name),))
+    )
+
+
 def _streams(cfg, split: str, route: int) -> dict[str, np.random.Generator]:
-    seq = np.random.SeedSequence([cfg.seed, SPLIT_IDS[split], route])
-    return {
-        name: np.random.default_rng(child)
-        for name, child in zip(_STREAMS, seq.spawn(len(_STREAMS)), strict=True)
-    }
+    return {name: _stream(cfg, split, route, name) for name in _STREAMS}
+
+
+def receiver_mix(cfg: ml_collections.ConfigDict, split: str) -> dict[str, float]:
+    """A split's receiver-profile weights, normalised, in ``cfg.gnss.profiles`` order.
+
+    Raises:
+      ValueError: unknown profile names, no positive weight, or the held-out profile
+        (``cfg.gnss.held_out``) with a weight in a training split.
+    """
+    if split not in SPLIT_IDS:
+        raise ValueError(f"split: expected one of {SPLITS}, got {split!r}")
+    mix = cfg[split].receiver_mix
+    known = list(cfg.gnss.profiles.keys())
+    unknown = sorted(set(mix.keys()) - set(known))
+    if unknown:
+        raise ValueError(f"config.{split}.receiver_mix: unknown profile(s) {unknown}; "
+                         f"expected names from {known}")
+    weights = np.array([float(mix.get(name, 0.0)) for name in known])
+    if np.any(weights < 0) or weights.sum() <= 0:
+        raise ValueError(f"config.{split}.receiver_mix: expected weights >= 0 with a "
+                         f"positive sum, got {dict(mix)}")
+    held_out = cfg.gnss.get("held_out", "")
+    if split in TRAIN_SPLITS and held_out and mix.get(held_out, 0.0) > 0:
+        raise ValueError(f"config.{split}.receiver_mix: {held_out!r} is held out "
+                         f"(config.gnss.held_out) and must not be trained on")
+    return dict(zip(known, weights / weights.sum(), strict=True))
+
+
+def route_receiver(cfg: ml_collections.ConfigDict, split: str, route: int) -> tuple[str, float]:
+    """The receiver profile and fix latency (s) of a route: a pure function of
+    (seed, split, route), no simulation.
+
+    Profiles follow a Weyl sequence over the routes (offset by the seed and split), so
+    any run of routes holds each profile in proportion to the split's weights within a
+    route or two; the latency is uniform in the profile's ``latency_range_s``.
+    """
+    mix = receiver_mix(cfg, split)
+    names = list(mix)
+    cum = np.cumsum(list(mix.values()))
+    offset = _stream(cfg, split, 0, "mix").random()
+    u = (offset + route * _GOLDEN) % 1.0
+    name = names[min(int(np.searchsorted(cum, u, side="right")), len(names) - 1)]
+    lo, hi = _profile_value(cfg.gnss, name, "latency_range_s")
+    return name, float(lo + (hi - lo) * _stream(cfg, split, route, "receiver").random())
+
+
+def _profile_value(gnss_cfg, name: str, key: str):
+    profile = gnss_cfg.profiles[name]
+    return profile[key] if key in profile else gnss_cfg[key]
+
+
+def route_car(cfg: ml_collections.ConfigDict, split: str, route: int) -> vehicle.Car:
+    """The car of a route (the config's own where variety is off for the split)."""
+    if cfg.variety.enabled and cfg[split].get("vehicle_variety", True):
+        return vehicle.sample_car(_stream(cfg, split, route, "vehicle"), cfg)
+    return vehicle.nominal_car(cfg)
+
+
+def _segment_routes(cfg, split: str, indices) -> np.ndarray:
+    lay = layout(cfg, split)
+    total = cfg[split].num_segments
+    indices = np.arange(total) if indices is None else np.asarray(indices, int).reshape(-1)
+    if np.any((indices < 0) | (indices >= total)):
+        raise ValueError(f"indices: split {split!r} has segments 0..{total - 1}")
+    return indices // lay.keep
+
+
+def segment_receivers(
+    cfg: ml_collections.ConfigDict, split: str, indices: Sequence[int] | None = None
+) -> np.ndarray:
+    """Each segment's receiver profile name, ``[len(indices)]`` str (default: the whole
+    split), without simulating anything."""
+    routes = _segment_routes(cfg, split, indices)
+    names = {int(r): route_receiver(cfg, split, int(r))[0] for r in np.unique(routes)}
+    return np.array([names[int(r)] for r in routes], dtype=str)
+
+
+def segment_vehicles(
+    cfg: ml_collections.ConfigDict, split: str, indices: Sequence[int] | None = None
+) -> dict[str, np.ndarray]:
+    """Each segment's car (:class:`jaxfuse.sim.vehicle.Car` fields) and receiver latency,
+    as arrays ``[len(indices)]`` (default: the whole split), without simulating."""
+    routes = _segment_routes(cfg, split, indices)
+    cars = {int(r): route_car(cfg, split, int(r)) for r in np.unique(routes)}
+    out = {k: np.asarray(v) for k, v in
+           vehicle.stack_cars([cars[int(r)] for r in routes])._asdict().items()}
+    latency = {int(r): route_receiver(cfg, split, int(r))[1] for r in np.unique(routes)}
+    out["latency_s"] = np.array([latency[int(r)] for r in routes])
+    return out
 
 
 def simulate_routes(cfg: ml_collections.ConfigDict, split: str, routes: Sequence[int]):
@@ -127,21 +238,24 @@ def simulate_routes(cfg: ml_collections.ConfigDict, split: str, routes: Sequence
     blocks = vehicle.stack_blocks(
         [scenarios.sample_blocks(r, duration, cfg.driving, sc.driving_mix) for r in pick["driving"]]
     )
-    traj = vehicle.simulate(blocks, dt, psi0, pick["road"], cfg)
+    car = vehicle.stack_cars([route_car(cfg, split, r) for r in routes])
+    traj = vehicle.simulate(blocks, dt, psi0, pick["road"], cfg, car)
     maps = [
         scenarios.sample_environment_map(
             r, d, cfg.environment, sc.environment_mix, sc.get("min_tunnels", 0)
         )
         for r, d in zip(pick["environment"], traj.distance[:, -1], strict=True)
     ]
-    epochs = gnss.epoch_truth(traj, lay.steps_per_epoch, cfg.gnss.latency_s, cfg.imu_rate_hz)
+    profiles, latency = zip(*(route_receiver(cfg, split, r) for r in routes), strict=True)
+    latency = np.array(latency)
+    epochs = gnss.epoch_truth(traj, lay.steps_per_epoch, latency, cfg.imu_rate_hz)
     env = gnss.environment_along(maps, epochs)
-    receiver = gnss.receiver(epochs, env, pick["gnss"], cfg.gnss)
-    frames = schema.SensorFrames(
-        imu=sensors.imu(traj, pick["imu"], cfg.imu, cfg.imu_rate_hz),
-        chassis=sensors.chassis(traj, pick["chassis"], cfg),
-        dt=dt,
+    receiver = gnss.receivers(
+        epochs, env, pick["gnss"], cfg.gnss, profiles, latency, _tunnel_override(sc)
     )
+    imu = sensors.imu(traj, pick["imu"], cfg.imu, cfg.imu_rate_hz, car)
+    chassis = sensors.derive_absent(imu, sensors.chassis(traj, pick["chassis"], cfg, car), car)
+    frames = schema.SensorFrames(imu=imu, chassis=chassis, dt=dt)
     truth = np.stack([traj.x, traj.y, traj.v, processes.wrap_angle(traj.psi)], axis=-1)
     return schema.Drive(
         frames=frames,
@@ -152,12 +266,54 @@ def simulate_routes(cfg: ml_collections.ConfigDict, split: str, routes: Sequence
     )
 
 
-def poor_epochs(drive: schema.Drive) -> np.ndarray:
-    """Epochs where GNSS is poor: no fix, worse than RTK float, or not under open sky."""
+_TUNNEL_MODES = {
+    "silent": (0.0, 0.0),
+    "stale": (1.0, 0.0),
+    "dead_reckoning": (0.0, 1.0),
+}
+
+
+def _tunnel_override(sc) -> dict | None:
+    """A split's forced tunnel behaviour as receiver overrides (None: the receiver's own)."""
+    mode = sc.get("tunnel_mode", "")
+    if not mode:
+        return None
+    if mode not in _TUNNEL_MODES:
+        raise ValueError(f"tunnel_mode: expected '' or one of {sorted(_TUNNEL_MODES)}, "
+                         f"got {mode!r}")
+    p_stale, p_dr = _TUNNEL_MODES[mode]
+    return {"tunnel": {"p_stale": p_stale, "p_dead_reckoning": p_dr}}
+
+
+def poor_epochs(
+    drive: schema.Drive,
+    cfg: ml_collections.ConfigDict | None = None,
+    profiles: Sequence[str] | None = None,
+) -> np.ndarray:
+    """Epochs where GNSS is poor ``[B, N]``: not under open sky, a fix without geometry,
+    no fix where the receiver sends one, or a reported solution type worse than RTK
+    float (worse than the receiver's best where that is below float).
+
+    Args:
+      drive: a batch of routes or segments.
+      cfg, profiles: the data config and each drive's receiver profile, for the
+        receivers' rates and best types; without them every receiver counts as 5 Hz RTK.
+    """
     g = drive.gnss
+    n = g.available.shape[-1]
+    best = np.full(g.available.shape[:-1], int(SolutionType.RTK_FIXED))
+    divisor = np.ones(g.available.shape[:-1], int)
+    if profiles is not None:
+        best = np.array([_profile_value(cfg.gnss, p, "max_solution_type") for p in profiles])
+        divisor = np.array([_profile_value(cfg.gnss, p, "rate_divisor") for p in profiles])
+    threshold = np.minimum(int(SolutionType.RTK_FLOAT), best)[..., None]
+    on_rate = np.arange(n) % divisor[..., None] == divisor[..., None] - 1
+    kind = np.asarray(g.solution_type)
+    judged = g.available & (kind >= 0)  # an UNKNOWN type is not held against a fix
     return (
-        ~g.available
-        | (g.solution_type < SolutionType.RTK_FLOAT)
+        (~g.available & on_rate)
+        | ~np.asarray(schema.has_geometry(g))
+        | (judged & (kind < threshold))
         | (drive.environment != Environment.OPEN_SKY)
     )
 
@@ -199,6 +355,7 @@ def _cut(route: schema.Drive, b: int, window: int, lay: Layout) -> schema.Drive:
             dop=g.dop[b, epochs].astype(f32),
             solution_type=g.solution_type[b, epochs].astype(np.int32),
             available=g.available[b, epochs].astype(bool),
+            latency=g.latency[b, epochs].astype(f32),
         ),
         truth=(route.truth[b, steps] - shift).astype(f32),
         initial_state=(route.truth[b, s0 - 1] - shift).astype(f32),
@@ -222,7 +379,7 @@ def segments(cfg: ml_collections.ConfigDict, split: str, indices: Sequence[int])
     for c in range(0, len(routes), per_chunk):
         chunk = routes[c : c + per_chunk]
         batch = simulate_routes(cfg, split, chunk)
-        poor = poor_epochs(batch)
+        poor = poor_epochs(batch, cfg, [route_receiver(cfg, split, r)[0] for r in chunk])
         for b, route in enumerate(chunk):
             windows = _choose_windows(cfg, split, route, poor[b], lay)
             for slot, w in enumerate(windows):
@@ -293,9 +450,21 @@ def batch_iterator(
         batch += 1
 
 
+def source_digest() -> str:
+    """SHA-256 of the simulator's source (``jaxfuse/sim/*.py``, ``jaxfuse/schema.py`` and
+    ``jaxfuse/io/logformat.py``, whose ``derive_missing_chassis`` it uses), hex."""
+    digest = hashlib.sha256()
+    paths = sorted({p for pattern in _SOURCE_GLOBS for p in _SOURCE_ROOT.glob(pattern)})
+    for path in paths:
+        digest.update(path.relative_to(_SOURCE_ROOT).as_posix().encode() + b"\0")
+        digest.update(path.read_bytes() + b"\0")
+    return digest.hexdigest()
+
+
 def config_hash(cfg: ml_collections.ConfigDict) -> str:
-    """SHA-256 of the data config (and the cache format), hex."""
-    text = json.dumps(cfg.to_dict(), sort_keys=True, default=repr) + CACHE_FORMAT
+    """SHA-256 of the data config and of the simulator's source (:func:`source_digest`),
+    hex: a change to either invalidates a cache."""
+    text = json.dumps(cfg.to_dict(), sort_keys=True, default=repr) + source_digest()
     return hashlib.sha256(text.encode()).hexdigest()
 
 

@@ -1,23 +1,32 @@
-"""Environment-driven model of a dual-antenna GNSS receiver at the update rate.
+"""Environment-driven model of a GNSS receiver at the update rate, and its population.
 
 Per epoch, from slowly varying latent processes (unit Gauss-Markov, mapped to (0, 1)
-scores), the receiver picks a solution type against the place's shares, drops epochs,
-tracks satellites and reports HDOP. The position error is the sum of
+scores), the receiver picks a solution type against the place's shares (capped at its
+best type), drops epochs, tracks satellites and reports HDOP. The position error is the
+sum of
 
 * base noise: actual_std[type] x HDOP x the environment's noise factor, part correlated
   (Gauss-Markov) and part white;
 * NLOS multipath: a Gauss-Markov bias in the along/cross-track frame whose std is the
-  place's (x the stretch's severity) and whose correlation decays with time and distance
-  driven; it grows in over its time constant as a canyon begins and fades after it;
-  weighted by how much each solution type lets it through (none for RTK fixed);
+  place's (x the stretch's severity x the receiver's ``nlos_scale``) and whose
+  correlation decays with time and distance driven; it grows in over its time constant
+  as a canyon begins and fades after it; weighted by how much each solution type lets it
+  through (none for RTK fixed);
 * re-acquisition jumps after an outage: an offset per episode, decaying as the receiver
   climbs the ladder single -> DGNSS -> float -> fixed;
-* wild outliers: rare, metres to kilometres, with unremarkable flags.
+* wild outliers: rare, 20 m to 2 km, flagged with the best type the receiver (and the
+  ladder) allows and that type's small std.
 
 The reported std is reported_std[type] x HDOP: the receiver cannot see NLOS, so in canyons
-it understates the error by a large factor. Positions, Doppler speed and heading describe
-the vehicle ``latency_s`` before the epoch's time stamp. Doppler speed is reported signed,
-like the truth: the ENU Doppler velocity projected on the vehicle's axis.
+it understates the error by a large factor. Positions, speed and heading describe the
+vehicle ``latency`` before the epoch's time stamp. A dual-antenna receiver reports the
+Doppler velocity projected on the vehicle's axis (signed like the truth) and its
+heading; a single-antenna one reports the norm of the Doppler velocity (unsigned) and its
+direction, the course over ground.
+
+Receiver profiles (``config.gnss.profiles``) override this model and its reporting
+conventions (:func:`profile_config`); :func:`receivers` runs a batch of routes whose
+receivers differ.
 """
 
 from __future__ import annotations
@@ -80,21 +89,22 @@ class EpochEnvironment(NamedTuple):
     outage_epoch: np.ndarray
 
 
-def epoch_truth(traj: Trajectory, steps_per_epoch: int, latency_s: float, rate_hz: float):
+def epoch_truth(traj: Trajectory, steps_per_epoch: int, latency_s, rate_hz: float):
     """Sample the truth at epochs ``n`` (steps ``(n + 1) R - 1``) and ``latency_s`` earlier.
 
-    The lag is interpolated linearly between samples using the nominal rate (the small
-    jitter option does not matter at this scale).
+    ``latency_s`` is a scalar or one value per route ``[B]``. The lag is interpolated
+    linearly between samples using the nominal rate (the small jitter option does not
+    matter at this scale).
     """
     idx = np.arange(steps_per_epoch - 1, traj.t.shape[1], steps_per_epoch)
-    lag = latency_s * rate_hz
-    whole = int(np.floor(lag))
-    frac = lag - whole
+    lag = np.broadcast_to(np.asarray(latency_s, np.float64) * rate_hz, traj.t.shape[:1])
+    whole = np.floor(lag).astype(int)[:, None]
+    frac = (lag - whole[:, 0])[:, None]
     k0 = np.clip(idx - whole, 0, None)
     k1 = np.clip(k0 - 1, 0, None)
 
     def lagged(a):
-        return (1.0 - frac) * a[:, k0] + frac * a[:, k1]
+        return (1.0 - frac) * np.take_along_axis(a, k0, 1) + frac * np.take_along_axis(a, k1, 1)
 
     return EpochTruth(
         t=traj.t[:, idx],
@@ -136,6 +146,13 @@ def _table(env_cfg: ml_collections.ConfigDict, name: str) -> np.ndarray:
     return np.array([env_cfg[e][name] for e in ENV_NAMES], np.float64)
 
 
+def _ladder_ceiling(progress, ladder) -> np.ndarray:
+    """Best solution type allowed at re-acquisition ``progress`` (RTK_FIXED at 1)."""
+    return int(SolutionType.SINGLE) + np.sum(
+        progress[..., None] >= np.asarray(ladder[1:]), axis=-1
+    )
+
+
 def _solution_type(score, place_p, progress, ladder) -> np.ndarray:
     """Solution type from a (0, 1) quality score against the place's shares."""
     p_fixed, p_float, p_dgnss = place_p
@@ -143,10 +160,7 @@ def _solution_type(score, place_p, progress, ladder) -> np.ndarray:
     kind = np.where(score > 1.0 - p_fixed - p_float - p_dgnss, int(SolutionType.DGNSS), kind)
     kind = np.where(score > 1.0 - p_fixed - p_float, int(SolutionType.RTK_FLOAT), kind)
     kind = np.where(score > 1.0 - p_fixed, int(SolutionType.RTK_FIXED), kind)
-    ceiling = int(SolutionType.SINGLE) + np.sum(
-        progress[..., None] >= np.asarray(ladder[1:]), axis=-1
-    )
-    return np.minimum(kind, ceiling)
+    return np.minimum(kind, _ladder_ceiling(progress, ladder))
 
 
 def _hold_last(values: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -156,19 +170,93 @@ def _hold_last(values: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.nd
     return last, np.take_along_axis(values, np.maximum(last, 0), axis=-1)
 
 
+def profile_config(cfg: ml_collections.ConfigDict, name: str) -> ml_collections.ConfigDict:
+    """The receiver model of profile ``name``: ``cfg`` (``config.gnss``) with its overrides."""
+    if name not in cfg.profiles:
+        raise ValueError(f"profile: expected one of {sorted(cfg.profiles)}, got {name!r}")
+    merged = cfg.copy_and_resolve_references()
+    merge_overrides(merged, cfg.profiles[name])
+    return merged
+
+
+def merge_overrides(node: ml_collections.ConfigDict, overrides) -> None:
+    """Apply nested ``overrides`` (a ConfigDict or dict) onto ``node`` in place."""
+    for key, value in overrides.items():
+        if isinstance(value, (ml_collections.ConfigDict, dict)):
+            merge_overrides(node[key], value)
+        else:
+            node[key] = value
+
+
+def receivers(
+    truth: EpochTruth,
+    env: EpochEnvironment,
+    rngs: Sequence[np.random.Generator],
+    cfg: ml_collections.ConfigDict,
+    profiles: Sequence[str],
+    latency: np.ndarray,
+    overrides=None,
+) -> schema.GnssEpochs:
+    """Receiver output for a batch of routes, each with its own profile and latency.
+
+    Routes are grouped by profile and each group goes through :func:`receiver` with the
+    profile's merged config (then ``overrides``); the result is in route order. Every
+    route draws from its own generator, so grouping does not change its numbers.
+
+    Args:
+      truth, env: as for :func:`receiver`, ``[B, N]``.
+      rngs: one generator per route.
+      cfg: ``config.gnss`` with its ``profiles``.
+      profiles: ``[B]`` profile names.
+      latency: ``[B]`` fix latency of each route, s (the lag ``truth`` was sampled with).
+      overrides: optional nested overrides applied to every profile (a split's tunnel mode).
+    """
+    names = np.asarray(profiles)
+    latency = np.asarray(latency, np.float64)
+    parts = []
+    for name in dict.fromkeys(profiles):
+        idx = np.flatnonzero(names == name)
+        pcfg = profile_config(cfg, name)
+        if overrides:
+            merge_overrides(pcfg, overrides)
+        parts.append(
+            (
+                idx,
+                receiver(
+                    EpochTruth(*(a[idx] for a in truth)),
+                    EpochEnvironment(*(a[idx] for a in env)),
+                    [rngs[i] for i in idx],
+                    pcfg,
+                    latency[idx],
+                ),
+            )
+        )
+    fields = []
+    for f in range(len(schema.GnssEpochs._fields)):
+        first = parts[0][1][f]
+        out = np.empty((names.size, *first.shape[1:]), first.dtype)
+        for idx, g in parts:
+            out[idx] = g[f]
+        fields.append(out)
+    return schema.GnssEpochs(*fields)
+
+
 def receiver(
     truth: EpochTruth,
     env: EpochEnvironment,
     rngs: Sequence[np.random.Generator],
     cfg: ml_collections.ConfigDict,
+    latency: np.ndarray | float = 0.0,
 ) -> schema.GnssEpochs:
-    """Receiver output for a batch of routes.
+    """Receiver output for a batch of routes with one receiver model.
 
     Args:
       truth: truth at the epochs.
       env: environment at the epochs.
       rngs: one generator per route for the receiver.
-      cfg: ``config.gnss``.
+      cfg: ``config.gnss``, or one profile of it (:func:`profile_config`).
+      latency: the routes' fix latency, s (scalar or ``[B]``), written to
+        ``GnssEpochs.latency``; ``truth`` must have been sampled with it.
 
     Returns:
       :class:`jaxfuse.schema.GnssEpochs` ``[B, N, ...]`` (float64 / int32 / bool).
@@ -180,19 +268,22 @@ def receiver(
     w = processes.normal(rngs, (17, n))  # rows: see the uses below, one row per use
     u = processes.uniform(rngs, (5, n))
     tunnel_mode = processes.uniform(rngs, ())
+    w_course = processes.normal(rngs, (2, n))  # cross-track Doppler of course receivers
     label, place = env.label, env.place
+    best = int(cfg.max_solution_type)
 
     def table(name, at=label):
         return _table(cfg.env, name)[at]
 
-    def unit_gm(i, tau):
-        return processes.gauss_markov(w[:, i], np.exp(-dt / tau), 1.0)
+    def unit_gm(i, tau, rows=w):
+        return processes.gauss_markov(rows[:, i], np.exp(-dt / tau), 1.0)
 
     q_sol = unit_gm(0, cfg.quality_tau_s)
     shares = tuple(table(k, place) for k in ("p_fixed", "p_float", "p_dgnss"))
     kind = _solution_type(
         processes.normal_cdf(q_sol), shares, env.progress, cfg.reacquisition.ladder
     )
+    kind = np.minimum(kind, best)
 
     # Satellites and geometry, correlated with the solution quality.
     reacq_sats = table("sats_mean", int(Environment.REACQUISITION))
@@ -210,12 +301,12 @@ def receiver(
         * np.exp(0.1 * w[:, 2])
     )
     dropped = processes.normal_cdf(unit_gm(3, cfg.drop_tau_s)) < table("p_drop")
-    available = ~dropped & (sats >= _MIN_FIX_SATS)
+    on_rate = np.arange(n) % cfg.rate_divisor == cfg.rate_divisor - 1
+    available = ~dropped & (sats >= _MIN_FIX_SATS) & on_rate
 
-    # Outliers first: they cap the flags at DGNSS (plausible-looking, not RTK).
+    # Outliers: wild errors that carry the receiver's best-looking flags.
     rate = table("outlier_rate") if cfg.outliers.enabled else np.zeros(shape)
     outlier = u[:, 0] < rate
-    kind = np.where(outlier, np.minimum(kind, int(SolutionType.DGNSS)), kind)
 
     # Position error.
     actual = np.asarray(cfg.actual_std_m)[kind] * hdop * table("noise_mult")
@@ -231,8 +322,9 @@ def receiver(
     error = np.stack(base, axis=-1)
     if cfg.nlos.enabled:
         coeff = np.exp(-dt / cfg.nlos.tau_s - ds / cfg.nlos.decorrelation_m)
-        along = processes.gauss_markov(w[:, 8], coeff, table("nlos_along_m", place) * env.severity)
-        cross = processes.gauss_markov(w[:, 9], coeff, table("nlos_cross_m", place) * env.severity)
+        size = env.severity * cfg.nlos_scale
+        along = processes.gauss_markov(w[:, 8], coeff, table("nlos_along_m", place) * size)
+        cross = processes.gauss_markov(w[:, 9], coeff, table("nlos_cross_m", place) * size)
         c, s = np.cos(truth.psi_fix), np.sin(truth.psi_fix)
         weight = np.asarray(cfg.nlos_weight)[kind]
         error += weight[..., None] * np.stack([along * c - cross * s, along * s + cross * c], -1)
@@ -246,29 +338,71 @@ def receiver(
     direction = 2.0 * np.pi * u[:, 2]
     error += np.stack([magnitude * np.cos(direction), magnitude * np.sin(direction)], -1)
     pos = np.stack([truth.x_fix, truth.y_fix], -1) + error
-    pos_std = np.asarray(cfg.reported_std_m)[kind] * hdop * np.exp(0.1 * w[:, 12])
+    # What the receiver says it has: outliers claim its best type (as far as the
+    # re-acquisition ladder allows).
+    ceiling = _ladder_ceiling(env.progress, cfg.reacquisition.ladder)
+    flag = np.where(outlier, np.minimum(best, ceiling), kind)
+    pos_std = np.asarray(cfg.reported_std_m)[flag] * hdop * np.exp(0.1 * w[:, 12])
 
-    # Doppler speed, signed like the truth.
-    v_err = table("doppler_std") * np.sqrt(0.5) * (unit_gm(13, cfg.doppler.tau_s) + w[:, 14])
-    speed = truth.v_fix + v_err
+    # Doppler speed and the heading.
+    doppler_std = table("doppler_std") * cfg.doppler_std_scale * np.sqrt(0.5)
+    v_err = doppler_std * (unit_gm(13, cfg.doppler.tau_s) + w[:, 14])
     speed_std = cfg.doppler.reported_std * hdop
-
-    heading, heading_std = _heading(truth, label, w[:, 15:17], u[:, 3:5], dt, cfg)
+    if cfg.heading_source == "dual_antenna":
+        speed = truth.v_fix + v_err  # signed like the truth: projected on the vehicle axis
+        heading, heading_std = _heading(truth, label, w[:, 15:17], u[:, 3:5], dt, cfg)
+    elif cfg.heading_source == "course":
+        v_cross = doppler_std * (unit_gm(0, cfg.doppler.tau_s, w_course) + w_course[:, 1])
+        speed, heading, heading_std = _course(truth, v_err, v_cross, speed_std, cfg)
+    else:
+        raise ValueError(
+            f"heading_source: expected 'dual_antenna' or 'course', got {cfg.heading_source!r}"
+        )
 
     z = np.concatenate([pos, speed[..., None], heading[..., None]], axis=-1)
     std = np.stack([pos_std, pos_std, speed_std, heading_std], axis=-1)
-    kind, z, std, sats, hdop, available = _outages(
-        truth, place, tunnel_mode, kind, z, std, sats, hdop, available, cfg.tunnel
+    sats_reported = np.round(sats * cfg.satellites_scale)
+    flag, z, std, sats_reported, dop, available = _outages(
+        truth, place, tunnel_mode, flag, z, std, sats_reported, hdop * cfg.dop_scale,
+        available, on_rate, cfg.tunnel,
     )
+    std = std * cfg.std_scale
     nan = np.nan
+    reports = cfg.reports
+
+    def reported(on, values):
+        mask = available[(...,) + (None,) * (values.ndim - available.ndim)]
+        return np.where(mask, values, nan) if on else np.full(values.shape, nan)
+
+    if reports.solution_type:
+        solution = np.where(available, flag, int(SolutionType.NONE))
+    else:
+        solution = np.full(shape, int(SolutionType.UNKNOWN))
     return schema.GnssEpochs(
         z=np.where(available[..., None], z, nan),
-        std=np.where(available[..., None], std, nan),
-        num_satellites=np.where(available, sats, nan),
-        dop=np.where(available, hdop, nan),
-        solution_type=np.where(available, kind, int(SolutionType.NONE)).astype(np.int32),
+        std=reported(reports.std, std),
+        num_satellites=reported(reports.satellites, sats_reported),
+        dop=reported(reports.dop, dop),
+        solution_type=solution.astype(np.int32),
         available=available,
+        latency=np.broadcast_to(np.asarray(latency, np.float64).reshape(-1, 1), shape).copy(),
     )
+
+
+def _course(truth, v_err, v_cross, speed_std, cfg):
+    """Single-antenna speed and course over ground from the ENU Doppler velocity.
+
+    The velocity is the truth along the direction of travel (the heading, or the heading
+    + pi when reversing) plus along- and cross-track Doppler errors; speed is its norm
+    (unsigned), the course its direction, NaN (with its std) below ``course_min_speed``.
+    """
+    along = np.abs(truth.v_fix) + v_err
+    speed = np.hypot(along, v_cross)
+    travel = truth.psi_fix + np.where(truth.v_fix < 0, np.pi, 0.0)
+    course = processes.wrap_angle(travel + np.arctan2(v_cross, along))
+    slow = speed < cfg.course_min_speed
+    course_std = speed_std / np.maximum(speed, cfg.course_min_speed)
+    return speed, np.where(slow, np.nan, course), np.where(slow, np.nan, course_std)
 
 
 def _heading(truth, label, w, u, dt, cfg):
@@ -300,15 +434,19 @@ def _heading(truth, label, w, u, dt, cfg):
     return np.where(valid, processes.wrap_angle(value), np.nan), reported
 
 
-def _outages(truth, place, mode_u, kind, z, std, sats, hdop, available, tunnel):
-    """Tunnel behaviour of the receiver: silent, stale repeats, or dead reckoning."""
+def _outages(truth, place, mode_u, kind, z, std, sats, dop, available, on_rate, tunnel):
+    """Tunnel behaviour of the receiver: silent, stale repeats, or dead reckoning.
+
+    Filled epochs (on the receiver's own rate) carry DOP ``stale_dop`` and at most three
+    satellites; their solution type is the held one (stale) or SINGLE (dead reckoning).
+    """
     in_tunnel = place == Environment.TUNNEL
     stale = mode_u < tunnel.p_stale
     dead_reckoning = ~stale & (mode_u < tunnel.p_stale + tunnel.p_dead_reckoning)
     good = available & ~in_tunnel
     last, held_kind = _hold_last(kind, good)
     held = last >= 0
-    fill = in_tunnel & held & (stale | dead_reckoning)[:, None]
+    fill = in_tunnel & held & (stale | dead_reckoning)[:, None] & on_rate
     take = np.maximum(last, 0)[..., None]
     held_z = np.take_along_axis(z, take, axis=1)
     held_std = np.take_along_axis(std, take, axis=1)
@@ -324,6 +462,6 @@ def _outages(truth, place, mode_u, kind, z, std, sats, hdop, available, tunnel):
     z = np.where(fill[..., None], extrapolated, z)
     std = np.where(fill[..., None], grown, std)
     kind = np.where(fill, np.where(dr, int(SolutionType.SINGLE), held_kind), kind)
-    hdop = np.where(fill, tunnel.stale_dop, hdop)
+    dop = np.where(fill, tunnel.stale_dop, dop)
     sats = np.where(fill, np.minimum(sats, _MAX_OUTAGE_SATS), sats)
-    return kind, z, std, sats, hdop, available | fill
+    return kind, z, std, sats, dop, available | fill

@@ -64,6 +64,76 @@ class Trajectory(NamedTuple):
     bank_rate: np.ndarray
 
 
+class Car(NamedTuple):
+    """Per-route vehicle and sensor parameters, ``[B]`` each (scalars for one route).
+
+    Attributes:
+      wheelbase_m: wheelbase, m.
+      steering_ratio: steering wheel angle / road-wheel angle.
+      speed_scale: relative scale error of the CAN speed (0: none).
+      imu_bias_mult, imu_scale_mult: factors on the IMU turn-on biases and scale factors.
+      mount_roll_rad, mount_pitch_rad: IMU mounting tilt on top of the misalignment.
+      has_wheels, has_steering, has_esc, has_stationary: bool, the car reports those
+        chassis channels (ESC: accelerations and yaw rate); absent ones are derived
+        from the others as readers do (:func:`jaxfuse.io.logformat.derive_missing_chassis`).
+      vibration_mult: factor on the IMU's road and engine vibration.
+      vibration_mount_hz, vibration_body_hz: its mount and body-mode resonances, Hz.
+    """
+
+    wheelbase_m: np.ndarray
+    steering_ratio: np.ndarray
+    speed_scale: np.ndarray
+    imu_bias_mult: np.ndarray
+    imu_scale_mult: np.ndarray
+    mount_roll_rad: np.ndarray
+    mount_pitch_rad: np.ndarray
+    has_wheels: np.ndarray
+    has_steering: np.ndarray
+    has_esc: np.ndarray
+    has_stationary: np.ndarray
+    vibration_mult: np.ndarray
+    vibration_mount_hz: np.ndarray
+    vibration_body_hz: np.ndarray
+
+
+def nominal_car(cfg: ml_collections.ConfigDict) -> Car:
+    """The config's one car (``cfg.vehicle``): every chassis channel, no extra errors."""
+    v = cfg.vehicle
+    return Car(v.wheelbase_m, v.steering_ratio, 0.0, 1.0, 1.0, 0.0, 0.0, True, True, True, True,
+               1.0, cfg.imu.vibration_mount_hz, cfg.imu.vibration_body_hz)
+
+
+def sample_car(rng: np.random.Generator, cfg: ml_collections.ConfigDict) -> Car:
+    """One route's car drawn from ``cfg.variety`` (a fixed sequence of draws)."""
+    var = cfg.variety
+
+    def log_uniform(bounds):
+        lo, hi = np.log(bounds)
+        return float(np.exp(lo + (hi - lo) * rng.random()))
+
+    wheelbase = float(rng.uniform(*var.wheelbase_m))
+    ratio = float(rng.uniform(*var.steering_ratio))
+    speed_scale = float(rng.uniform(-var.speed_scale, var.speed_scale))
+    bias = log_uniform(var.imu_bias_mult)
+    scale = log_uniform(var.imu_scale_mult)
+    roll = float(rng.uniform(*var.mount_roll_rad))
+    pitch = float(rng.uniform(*var.mount_pitch_rad))
+    absent = rng.random(4) < np.array(
+        [var.p_no_wheels, var.p_no_steering, var.p_no_esc, var.p_no_stationary]
+    )
+    # Drawn after the others, so adding them left the other fields' draws unchanged.
+    vibration = log_uniform(var.vibration_mult)
+    mount_hz = float(rng.uniform(*var.vibration_mount_hz))
+    body_hz = float(rng.uniform(*var.vibration_body_hz))
+    return Car(wheelbase, ratio, speed_scale, bias, scale, roll, pitch, *(~absent).tolist(),
+               vibration, mount_hz, body_hz)
+
+
+def stack_cars(cars: Sequence[Car]) -> Car:
+    """Stack per-route cars to ``[B]`` arrays."""
+    return Car(*(np.asarray(f) for f in zip(*cars, strict=True)))
+
+
 def stack_blocks(blocks: Sequence[Blocks]) -> Blocks:
     """Stack equally long per-route blocks to ``[B, NB]``."""
     return Blocks(*(np.stack(f) for f in zip(*blocks, strict=True)))
@@ -190,12 +260,18 @@ def road_profile(
     return grade, bank, dgrade, dbank
 
 
+def _column(value, like: np.ndarray) -> np.ndarray:
+    """A per-route value ``[B]`` (or scalar) as ``[B, 1]`` against ``like [B, T]``."""
+    return np.broadcast_to(np.asarray(value, np.float64), like.shape[:1])[:, None]
+
+
 def simulate(
     blocks: Blocks,
     dt: np.ndarray,
     psi0: np.ndarray,
     road_rngs: Sequence[np.random.Generator],
     cfg: ml_collections.ConfigDict,
+    car: Car | None = None,
 ) -> Trajectory:
     """Drive a batch of routes through their blocks.
 
@@ -205,6 +281,7 @@ def simulate(
       psi0: ``[B]`` initial heading, rad.
       road_rngs: one generator per route for the road profile.
       cfg: the data config (``vehicle``, ``driving``, ``road``).
+      car: per-route cars (:func:`stack_cars`) for their wheelbases; default the config's.
 
     Returns:
       :class:`Trajectory` starting at the origin.
@@ -212,7 +289,7 @@ def simulate(
     t = np.cumsum(dt, axis=-1)
     v, accel, kappa = speed_and_curvature(blocks, t, cfg.driving)
     lock = cfg.vehicle.max_road_wheel_angle_rad
-    wheelbase = cfg.vehicle.wheelbase_m
+    wheelbase = cfg.vehicle.wheelbase_m if car is None else _column(car.wheelbase_m, v)
     steer = np.clip(np.arctan(wheelbase * kappa * np.sign(v)), -lock, lock)
     yaw_rate = v * np.tan(steer) / wheelbase
     psi = processes.cumtrapz(yaw_rate, dt, psi0)

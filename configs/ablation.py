@@ -1,0 +1,38 @@
+"""The generalization ablation: what the receiver mixture and the field masking each buy.
+
+    python train.py --config configs/ablation.py:VARIANT --workdir workdir/ablation_VARIANT \\
+        --noevaluate
+
+VARIANT is one of
+
+* ``no_mixture``: the paper's setting, one receiver (RTK with dual antenna) and one car in
+  training, no masking of quality fields;
+* ``no_masking``: the receiver and vehicle mixture, no masking;
+* ``mixture``: the mixture with masking (the default configuration's data and losses).
+
+All three train on a quarter of the default budget (8 + 5 epochs), so they compare with
+each other, not with the default model. Wild-fix injection stays on in all three (it is
+not part of the mixture).
+"""
+
+from configs import default
+
+VARIANTS = ("no_mixture", "no_masking", "mixture")
+
+
+def get_config(variant: str = "mixture"):
+    if variant not in VARIANTS:
+        raise ValueError(f"variant: expected one of {VARIANTS}, got {variant!r}")
+    config = default.get_config()
+    config.train.short_epochs = 8
+    config.train.long_epochs = 5
+    if variant in ("no_mixture", "no_masking"):
+        config.augment.mask_prob = 0.0
+        config.augment.all_absent_prob = 0.0
+    if variant == "no_mixture":
+        for split in ("train_short", "train_long"):
+            mix = config.data[split].receiver_mix
+            for name in mix.keys():
+                mix[name] = 1.0 if name == "rtk_dual" else 0.0
+            config.data[split].vehicle_variety = False
+    return config

@@ -1,0 +1,113 @@
+"""Training-time randomisation of what the receiver reports (not in the paper).
+
+A learned filter meets two things on drives it was not trained on that any finite
+simulated or logged data set shows too rarely; training makes both common:
+
+* **Absent quality fields.** Receivers differ in what they report: comma2k19's logged
+  u-blox fix has no std, DOP, satellite count or solution type, a phone gives no DOP. A
+  model trained only on a receiver that reports everything reads their absence as an
+  unseen input and distrusts every fix. Each segment loses each field group (std,
+  satellites, DOP, solution type) independently with ``mask_prob``, and all of them at
+  once with ``all_absent_prob``, so every pattern of absent fields is in distribution
+  (input-sensor dropout, as in arXiv 2407.15512).
+* **Wild fixes with good flags.** Real receivers now and then emit a fix hundreds of
+  metres or kilometres off that is flagged RTK fixed with a 2 cm std. Epochs are moved
+  by a log-uniform distance in ``outlier_range_m`` with probability ``outlier_prob``, and
+  a share ``outlier_good_flags`` of them claim the best flags (RTK fixed, cm std, many
+  satellites, low DOP, where the segment reports those fields). Their validity labels
+  follow from the truth, so the losses teach the gain to refuse them.
+
+Everything is a pure function of the batch and a key (the train step's, a function of
+the step), so a resumed run sees the same augmented batches.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import ml_collections
+
+from jaxfuse import schema
+
+# Flags a receiver claiming its best solution reports (RTK fixed, dual-antenna class).
+_GOOD_POSITION_STD = 0.02  # m
+_GOOD_SATELLITES = 20.0
+_GOOD_DOP = 0.8
+
+
+def mask_quality(gnss: schema.GnssEpochs, key: chex.PRNGKey, mask_prob: float,
+                 all_absent_prob: float) -> schema.GnssEpochs:
+    """Remove quality fields per segment, as a receiver that does not report them would.
+
+    Args:
+      gnss: a batch of segments' epochs, ``[B, N, ...]``.
+      key: PRNG key.
+      mask_prob: probability that a segment loses each of std, satellites, DOP and
+        solution type (independently).
+      all_absent_prob: probability that a segment loses all four.
+
+    Returns:
+      The epochs with absent fields NaN (solution type UNKNOWN), as the schema says.
+    """
+    batch = gnss.available.shape[0]
+    field_key, all_key = jax.random.split(key)
+    absent = jax.random.uniform(field_key, (batch, 4)) < mask_prob
+    absent = absent | (jax.random.uniform(all_key, (batch, 1)) < all_absent_prob)
+    return gnss._replace(
+        std=jnp.where(absent[:, 0, None, None], jnp.nan, gnss.std),
+        num_satellites=jnp.where(absent[:, 1, None], jnp.nan, gnss.num_satellites),
+        dop=jnp.where(absent[:, 2, None], jnp.nan, gnss.dop),
+        solution_type=jnp.where(
+            absent[:, 3, None], int(schema.SolutionType.UNKNOWN), gnss.solution_type
+        ),
+    )
+
+
+def inject_outliers(gnss: schema.GnssEpochs, key: chex.PRNGKey, prob: float,
+                    range_m: tuple[float, float], good_flags: float) -> schema.GnssEpochs:
+    """Move random available fixes by a log-uniform distance in a random direction.
+
+    Args:
+      gnss: epochs ``[B, N, ...]``.
+      key: PRNG key.
+      prob: probability per available epoch.
+      range_m: (smallest, largest) displacement, m.
+      good_flags: share of the moved fixes that claim the receiver's best flags (fields
+        the segment does not report stay absent).
+
+    Returns:
+      The epochs with the outliers in place.
+    """
+    u = jax.random.uniform(key, (*gnss.available.shape, 4))
+    moved = gnss.available & (u[..., 0] < prob)
+    lo, hi = jnp.log(jnp.asarray(range_m, jnp.float32))
+    distance = jnp.where(moved, jnp.exp(lo + (hi - lo) * u[..., 1]), 0.0)
+    direction = 2.0 * jnp.pi * u[..., 2]
+    z = gnss.z.at[..., 0].add(distance * jnp.cos(direction))
+    z = z.at[..., 1].add(distance * jnp.sin(direction))
+    good = moved & (u[..., 3] < good_flags)
+
+    def claim(value, best, flag=good):
+        return jnp.where(flag & jnp.isfinite(value), best, value)
+
+    std = gnss.std.at[..., :2].set(claim(gnss.std[..., :2], _GOOD_POSITION_STD, good[..., None]))
+    reported_type = gnss.solution_type != int(schema.SolutionType.UNKNOWN)
+    return gnss._replace(
+        z=z,
+        std=std,
+        num_satellites=claim(gnss.num_satellites, _GOOD_SATELLITES),
+        dop=claim(gnss.dop, _GOOD_DOP),
+        solution_type=jnp.where(good & reported_type, int(schema.SolutionType.RTK_FIXED),
+                                gnss.solution_type),
+    )
+
+
+def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
+                  config: ml_collections.ConfigDict) -> schema.Drive:
+    """Both randomisations on a training batch ``[B, ...]`` (``config.augment``)."""
+    mask_key, outlier_key = jax.random.split(key)
+    gnss = mask_quality(batch.gnss, mask_key, config.mask_prob, config.all_absent_prob)
+    gnss = inject_outliers(gnss, outlier_key, config.outlier_prob,
+                           tuple(config.outlier_range_m), config.outlier_good_flags)
+    return batch._replace(gnss=gnss)

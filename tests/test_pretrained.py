@@ -1,0 +1,79 @@
+"""The shipped model (jaxfuse.pretrained): it loads, and wild fixes or fixes without
+geometry do not move it, whatever their flags claim."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import synthetic_drive
+from jaxfuse import filter as jf
+from jaxfuse import metrics, pretrained, schema
+
+NUM_CYCLES = 60
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    model, params = pretrained.load()
+    run = jax.jit(lambda p, carry, cycles: jf.run(model, p, carry, cycles))
+    return model, params, run
+
+
+def _rtk(drive, rng):
+    """The drive's epochs as a dual-antenna RTK receiver reports them: 2 cm fixes."""
+    truth = schema.epoch_truth(drive)
+    n = truth.shape[0]
+    z = truth + rng.normal(0, 1, truth.shape) * np.array([0.02, 0.02, 0.03, 0.005])
+    gnss = schema.GnssEpochs(
+        z=z.astype(np.float32), std=np.tile(np.float32([0.02, 0.02, 0.05, 0.005]), (n, 1)),
+        num_satellites=np.full(n, 20.0, np.float32), dop=np.full(n, 0.8, np.float32),
+        solution_type=np.full(n, int(schema.SolutionType.RTK_FIXED), np.int32),
+        available=np.ones(n, bool), latency=np.zeros(n, np.float32))
+    return drive._replace(gnss=gnss)
+
+
+def _positions(shipped, drive):
+    model, params, run = shipped
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    out = run(params, carry, schema.drive_cycles(drive))[1]
+    return metrics.frame_estimates(out.predicted, out.updated)[..., :2], out
+
+
+def test_wild_fixes_flagged_rtk_fixed_do_not_move_it(shipped):
+    clean = _rtk(synthetic_drive(NUM_CYCLES, seed=7), np.random.default_rng(0))
+    z = np.asarray(clean.gnss.z).copy()
+    z[20, :2] += [500.0, 0.0]  # 500 m and 2 km off, RTK fixed, 2 cm std
+    z[40, :2] += [-1414.2, 1414.2]
+    wild = clean._replace(gnss=clean.gnss._replace(z=z))
+    reference, _ = _positions(shipped, clean)
+    moved, _ = _positions(shipped, wild)
+    shift = np.hypot(*(moved - reference).reshape(-1, 2).T)
+    assert shift.max() < 5.0, f"a wild fix moved the filter by {shift.max():.2f} m"
+
+
+def test_fixes_without_geometry_get_no_gain(shipped):
+    """Stale or dead-reckoned fixes as receivers emit them in tunnels: DOP 99.99 or fewer
+    than 4 satellites, still claiming RTK fixed with 1 cm."""
+    drive = _rtk(synthetic_drive(NUM_CYCLES, seed=8), np.random.default_rng(1))
+    dop = np.asarray(drive.gnss.dop).copy()
+    sats = np.asarray(drive.gnss.num_satellites).copy()
+    z = np.asarray(drive.gnss.z).copy()
+    dop[25:35] = 99.99
+    sats[45:50] = 2.0
+    z[25:35, :2] = z[24, :2]  # stale: the last good fix repeated while the car moves on
+    flagged = drive._replace(gnss=drive.gnss._replace(dop=dop, num_satellites=sats, z=z))
+    _, out = _positions(shipped, flagged)
+    gain = np.asarray(out.gain)
+    assert gain[25:35].max() < 0.05 and gain[45:50].max() < 0.05
+
+
+def test_a_damaged_export_is_refused(tmp_path, shipped):
+    model, params, _ = shipped
+    from configs import default
+
+    folder = pretrained.export(default.get_model_config(), params, tmp_path / "m")
+    data = (folder / "params.msgpack").read_bytes()
+    (folder / "params.msgpack").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="damaged"):
+        pretrained.load(folder)
