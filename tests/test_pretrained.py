@@ -69,8 +69,9 @@ def test_fixes_without_geometry_get_no_gain(shipped):
 
 
 def test_a_damaged_export_is_refused(tmp_path, shipped):
-    model, params, _ = shipped
     from configs import default
+
+    _, params, _ = shipped
 
     folder = pretrained.export(default.get_model_config(), params, tmp_path / "m")
     data = (folder / "params.msgpack").read_bytes()

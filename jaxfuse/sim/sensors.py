@@ -21,7 +21,6 @@ from collections.abc import Sequence
 
 import ml_collections
 import numpy as np
-import scipy.fft
 
 from jaxfuse import schema
 from jaxfuse.io.logformat import derive_missing_chassis
@@ -185,8 +184,8 @@ def resonant_noise(
     if t % 2 == 0:
         weight[-1] = 1.0
     gain2 /= np.maximum((gain2 * weight).sum(-1, keepdims=True) / t, 1e-30)
-    spectrum = scipy.fft.rfft(drive, axis=1) * np.sqrt(gain2).astype(np.float32)[..., None]
-    return scipy.fft.irfft(spectrum, n=t, axis=1)
+    spectrum = np.fft.rfft(drive, axis=1) * np.sqrt(gain2)[..., None]
+    return np.fft.irfft(spectrum, n=t, axis=1).astype(np.float32)
 
 
 def wheel_ground_speeds(
