@@ -24,14 +24,11 @@ import resource
 import subprocess
 import sys
 import time
-from pathlib import Path
 
+import common
 import jax
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from benchmarks.latency import environment, load_config
 from jaxfuse import filter as jf
 from jaxfuse import nets, schema
 from jaxfuse.sim import datasets
@@ -58,7 +55,7 @@ def long_drive(hours: float, dead_reckoning: bool = False, offset=OFFSET) -> sch
 def run_mode(mode: str, config_path: str, hours: float, chunk: int, dead_reckoning: bool,
              offset) -> dict:
     """One form of the filter on the drive; returns timing, memory and its positions."""
-    model = nets.make_model(load_config(config_path))
+    model = nets.make_model(common.load_config(config_path, model=True))
     params = jf.init_params(model, jax.random.key(0))
     drive = long_drive(hours, dead_reckoning, offset)
     cycles = schema.drive_cycles(drive)
@@ -116,7 +113,8 @@ def _in_subprocess(args, mode: str, dead_reckoning: bool, offset) -> dict:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=str(Path(__file__).parents[1] / "configs/paper.py"))
+    parser.add_argument("--config", default=common.DEFAULT_CONFIG,
+                        help="a config file (path[:argument], as train.py's --config)")
     parser.add_argument("--hours", type=float, default=2.0)
     parser.add_argument("--chunk", type=int, default=500, help="cycles per chunk")
     parser.add_argument("--json", default=None)
@@ -142,7 +140,7 @@ def main():
                                                          near[True]).max())
         rows.append(row)
 
-    env = environment()
+    env = common.environment()
     print(json.dumps(env))
     print(f"{args.hours:g} h drive, {rows[0]['cycles']} cycles, 150 km from the origin")
     print(f"{'mode':<10} {'compile s':>9} {'wall s':>7} {'us/cycle':>9} {'RSS MiB':>8} "
@@ -153,9 +151,7 @@ def main():
               f"{per_cycle:>9.1f} {row['peak_rss_mib']:>8.0f} {row['rss_before_mib']:>8.0f} "
               f"{row.get('xla_temp_mib', float('nan')):>9.1f} {row['drift_vs_origin_m']:>8.4f} "
               f"{row.get('dead_reckoning_drift_m', float('nan')):>10.4f} {row['finite']!s:>6}")
-    if args.json:
-        Path(args.json).write_text(json.dumps({**env, "hours": args.hours, "results": rows},
-                                              indent=2))
+    common.write_json(args.json, {**env, "hours": args.hours, "results": rows})
 
 
 if __name__ == "__main__":

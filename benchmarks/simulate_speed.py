@@ -11,8 +11,9 @@ segments, single-threaded numpy, and extrapolates to the paper-scale counts (10,
 from __future__ import annotations
 
 import argparse
-import json
 import time
+
+import common
 
 from jaxfuse.sim import config, datasets
 
@@ -62,9 +63,7 @@ def main() -> None:
         f"{long_rate * long_steps:,.0f} steps/s"
     )
     print(f"paper-scale training set ({hours:.0f} h of driving): ~{paper_s / 60:.1f} min")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(result, f, indent=1)
+    common.write_json(args.json, {**common.environment(), **result})
 
 
 if __name__ == "__main__":

@@ -12,8 +12,12 @@ backward, clipping and AdamW) at each batch size, for:
   or host devices forced by the caller); on a CPU with one device, this script runs
   itself again in a subprocess with ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
   (it must be set before jax is imported) and merges that run's rows;
-* the PyTorch reference (``benchmarks/torch_reference.py``, on CUDA when torch sees a GPU),
-  when torch is importable.
+* the PyTorch reference (the ``benchmarks/torch_reference`` package, on CUDA when torch
+  sees a GPU), when torch is importable.
+
+Neither side randomises the receiver's reports (``jaxfuse.augment``, which
+``training.train`` applies before each step): the jaxfuse step is built with
+``augment_config=None``, as the reference's step has no augmentation.
 
 Segments are simulated train_short segments (``jaxfuse.sim.datasets.generate_split``, the
 data the trainer loads); a batch is a random draw of rows from a pool of them, gathered and
@@ -27,53 +31,43 @@ step; the compile time (``lower().compile()`` of the jitted step) is reported ap
 Untrained weights, the same on both sides: the time does not depend on them.
 
 torch's threads synchronise at every operation, so on cores shared with other work its
-step can slow down many-fold (on 2 busy cores, 2 threads took 6-12 s a step at batch 64
-where 1 thread took 0.55 s and 2 threads on idle cores 0.40 s): time on idle cores, or
-compare ``--torch-threads 1``.
+step can slow down many-fold: time on idle cores, or compare ``--torch-threads 1``.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
+import common
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from jaxfuse import filter as jf
 from jaxfuse import nets, schema, training
 from jaxfuse.sim import datasets
 
-TORCH_AVAILABLE = importlib.util.find_spec("torch") is not None
+TORCH_AVAILABLE = common.torch_available()
 SCHEDULE_STEPS = 1000  # length of the learning-rate schedule (the rate does not change time)
-
-
-def load_config(path: str):
-    """The full configuration (``get_config()``) of a ``configs/*.py`` file."""
-    spec = importlib.util.spec_from_file_location("config_module", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module.get_config()
 
 
 def simulate_pool(config, size: int) -> tuple[schema.Drive, float]:
     """``size`` train_short segments (numpy, ``[size, ...]``) and the simulator's rate in
     segments per second (after a small warm-up call, so imports and caches are not timed)."""
     datasets.generate_split(config.data, "train_short", 0, min(size, 4))
-    start = time.perf_counter()
-    pool = datasets.generate_split(config.data, "train_short", 0, size)
-    return pool, size / (time.perf_counter() - start)
+    pool, seconds = common.timed_once(
+        lambda: datasets.generate_split(config.data, "train_short", 0, size), wait=_no_wait)
+    return pool, size / seconds
+
+
+def _no_wait(_):
+    """numpy results are ready when returned."""
 
 
 def batch_rows(pool_size: int, batch: int, seed: int = 0) -> np.ndarray:
@@ -114,23 +108,21 @@ def bench_jaxfuse(config, pool, batches, repeats: int, devices) -> list[dict]:
         state = training.TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params))
         state = training.replicate(state, mesh)
         picked = batch_rows(size, batch)
-        start = time.perf_counter()
-        data = training.shard_batch(jax.tree.map(lambda a, p=picked: a[p], pool), mesh)
-        jax.block_until_ready(data)
-        gather_s = time.perf_counter() - start
+        data, gather_s = common.timed_once(
+            lambda p=picked: training.shard_batch(jax.tree.map(lambda a: a[p], pool), mesh))
 
-        train_step = training.make_train_step(model, optimizer, config.loss, config.seed)
-        start = time.perf_counter()
-        compiled = train_step.lower(state, data).compile()
-        compile_s = time.perf_counter() - start
+        # No augmentation: the torch reference's step has none (see the module docstring).
+        train_step = training.make_train_step(model, optimizer, config.loss, config.seed,
+                                              augment_config=None)
+        compiled, compile_s = common.timed_once(
+            lambda s=state, d=data, f=train_step: f.lower(s, d).compile(), wait=_no_wait)
         state, terms = compiled(state, data)  # warm-up
         jax.block_until_ready((state, terms))
+
         times = np.empty(repeats)
-        for i in range(repeats):
-            start = time.perf_counter()
-            state, terms = compiled(state, data)
-            jax.block_until_ready((state, terms))
-            times[i] = time.perf_counter() - start
+        for i in range(repeats):  # the step donates its state: each call takes the last's
+            (state, terms), times[i] = common.timed_once(
+                lambda s=state, f=compiled, d=data: f(s, d))
         row = _row("jaxfuse", batch, mesh.size, times, frames, compile_s)
         row["gather_segments_per_s"] = batch / gather_s
         rows.append(row)
@@ -151,16 +143,13 @@ def bench_torch(config, pool, batches, repeats: int, device) -> list[dict]:
         train_step = tr.make_train_step(tm, config.train, config.loss, SCHEDULE_STEPS)
         picked = batch_rows(pool.truth.shape[0], batch)
         data = tr.to_torch(jax.tree.map(lambda a, p=picked: a[p], pool), device)
-        start = time.perf_counter()
-        train_step(data)  # warm-up: allocator and kernel selection
-        tr.synchronize(device)
-        warmup_s = time.perf_counter() - start
-        times = np.empty(repeats)
-        for i in range(repeats):
-            start = time.perf_counter()
-            train_step(data)
+
+        def wait(_):
             tr.synchronize(device)
-            times[i] = time.perf_counter() - start
+
+        # Warm-up: allocator and kernel selection.
+        _, warmup_s = common.timed_once(lambda s=train_step, d=data: s(d), wait)
+        times = common.timed(lambda s=train_step, d=data: s(d), repeats, wait)
         row = _row("torch", batch, 1, times, frames, None)
         row["warmup_step_s"] = warmup_s
         rows.append(row)
@@ -184,28 +173,10 @@ def data_parallel_subprocess(args, count: int) -> tuple[list[dict], dict]:
     return result["results"], {"data_parallel_xla_flags": env["XLA_FLAGS"]}
 
 
-def environment(torch_device) -> dict:
-    """Device, versions, cores and flags; torch's too unless ``torch_device`` is None."""
-    env = {
-        "device": str(jax.devices()[0].device_kind),
-        "platform": jax.default_backend(),
-        "device_count": jax.device_count(),
-        "jax_version": jax.__version__,
-        "python": platform.python_version(),
-        "cpu_count": os.cpu_count(),
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-    }
-    if torch_device is not None:
-        import torch
-
-        env |= {"torch_version": torch.__version__, "torch_threads": torch.get_num_threads(),
-                "torch_device": str(torch_device)}
-    return env
-
-
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=str(Path(__file__).parents[1] / "configs/paper.py"))
+    parser.add_argument("--config", default=common.DEFAULT_CONFIG,
+                        help="a config file (path[:argument], as train.py's --config)")
     parser.add_argument("--batches", type=int, nargs="+", default=None,
                         help="batch sizes (default 64 256 1024; 64 with --quick)")
     parser.add_argument("--repeats", type=int, default=None,
@@ -224,7 +195,7 @@ def main():
     args.batches = args.batches or ([64] if args.quick else [64, 256, 1024])
     args.repeats = args.repeats or (2 if args.quick else 3)
     args.pool = args.pool or (64 if args.quick else 256)
-    config = load_config(args.config)
+    config = common.load_config(args.config)
     pool, data_rate = simulate_pool(config, args.pool)
 
     if args.devices is not None:  # the data-parallel subprocess
@@ -232,7 +203,7 @@ def main():
             raise SystemExit(f"--devices {args.devices}: only {jax.device_count()} devices")
         rows = bench_jaxfuse(config, pool, args.batches, args.repeats,
                                 jax.devices()[: args.devices])
-        Path(args.json).write_text(json.dumps({"results": rows}))
+        common.write_json(args.json, {"results": rows}, indent=None)
         return
 
     torch_device = None
@@ -242,7 +213,7 @@ def main():
 
         torch.set_num_threads(args.torch_threads)
         torch_device = tr.default_device()
-    env = environment(torch_device)
+    env = common.environment(torch_device)
     print(json.dumps(env))
     print(f"simulator: {data_rate:.1f} segments/s ({args.pool} train_short segments)")
 
@@ -281,11 +252,10 @@ def main():
               for r in rows if r["impl"] == "torch" and r["batch"] in jax_single}
     for batch, ratio in ratios.items():
         print(f"torch : jaxfuse (one device) segments/s at batch {batch}: {ratio:.2f}")
-    if args.json:
-        Path(args.json).write_text(json.dumps(
-            {**env, "results": rows, "data_segments_per_s": data_rate,
-             "data_gather_segments_per_s": gather_rate, "frames_per_segment": frames,
-             "torch_to_jaxfuse_segments_per_s": ratios}, indent=2))
+    common.write_json(args.json, {
+        **env, "results": rows, "data_segments_per_s": data_rate,
+        "data_gather_segments_per_s": gather_rate, "frames_per_segment": frames,
+        "torch_to_jaxfuse_segments_per_s": ratios})
 
 
 if __name__ == "__main__":

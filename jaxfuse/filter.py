@@ -244,9 +244,9 @@ def _update(
 
 
 # Cycles whose input features are computed together: big enough for efficient batched
-# matmuls (1,000 frames at R = 20; measured at batch 1, paper sizes: 57.7, 53.5, 45.1 and
-# 43.0 us per cycle for blocks of 20, 25, 50 and 100), small enough that a long drive or
-# many vmapped vehicles never hold every frame's activations at once.
+# matmuls (1,000 frames at R = 20; the README's latency section gives the timings of
+# other block sizes), small enough that a long drive or many vmapped vehicles never
+# hold every frame's activations at once.
 BLOCK_CYCLES = 50
 
 
@@ -395,8 +395,8 @@ def shift_origin(carry: FilterCarry, offset: chex.Array) -> FilterCarry:
     """The same carry with positions measured from ``offset`` ``[2]`` (m, world frame).
 
     float32 positions far from the origin lose precision: 180 km out, one ulp is 16 mm
-    and a 5 m step per cycle rounds the same way every cycle (measured: 300 m of drift
-    over a two-hour straight drive of dead reckoning). The networks never see absolute
+    and a 5 m step per cycle rounds the same way every cycle, so the error grows with
+    the drive (see the README's long-drive results). The networks never see absolute
     positions, only innovations, so moving the origin changes nothing but the rounding;
     :func:`run_chunked` does it between chunks, and an online caller can do the same
     every few minutes (shifting its GNSS fixes by the same offset).

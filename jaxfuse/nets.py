@@ -1,9 +1,9 @@
 """The four networks of the paper: MotionNet, MeasurementNet, MeasurementClassifier, FusionNet.
 
 Flax ``linen`` rather than ``nnx``: the filter calls the networks inside ``lax.scan`` and
-``vmap`` from plain functions, which is linen's model of pure ``apply(params, ...)``; and
-a prototype measured ``nnx.jit`` at about 970 us per MotionNet call against 125 us for
-linen under ``jax.jit``. The modules hold the networks only; the recurrence, the physics
+``vmap`` from plain functions, which is linen's model of pure ``apply(params, ...)``, and
+``nnx.jit``'s per-call overhead was several times linen's under ``jax.jit`` in a
+prototype. The modules hold the networks only; the recurrence, the physics
 and the losses are plain functions elsewhere (:mod:`jaxfuse.filter`, :mod:`jaxfuse.physics`,
 :mod:`jaxfuse.losses`).
 
@@ -36,9 +36,9 @@ class ByteDropout(nn.Module):
     """Inverted dropout drawing one random byte per activation, four from each 32-bit
     word of the key's generator.
 
-    Dropout's random numbers dominated a training step (``jax.random.bernoulli`` draws a
-    32-bit word per activation: 1.9 s of a 0.9 s-without-dropout step at paper sizes,
-    batch 256, on 2 CPU cores); a byte each makes them four times fewer. The rate is
+    Dropout's random numbers dominated a training step on a CPU (``jax.random.bernoulli``
+    draws a 32-bit word per activation: more than half of a step at paper sizes); a byte
+    each makes them four times fewer. The rate is
     rounded to a multiple of 1/256 (0.1 -> 26/256 = 0.1016).
 
     Attributes:
@@ -90,7 +90,7 @@ class FusedLSTMCell(nn.Module):
 
     ``OptimizedLSTMCell`` keeps one kernel per gate and concatenates them on every call;
     inside a scan XLA hoists that out of the loop, but a streaming step pays it each
-    cycle (measured: 250 of the 540 us of a paper-sized step went to those copies). The
+    cycle (about half of a paper-sized streaming step in a profile). The
     initialisation is the same: lecun normal input kernels and orthogonal recurrent
     kernels, drawn per gate, and zero bias.
 

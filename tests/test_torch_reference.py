@@ -1,4 +1,5 @@
-"""The PyTorch reference (benchmarks/torch_reference.py) against jaxfuse, at tiny sizes."""
+"""The PyTorch reference (the benchmarks/torch_reference package) against jaxfuse, at tiny
+sizes."""
 
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ import pytest
 
 from configs import tiny
 from conftest import synthetic_drive
-from jaxfuse import training
+from jaxfuse import schema, training
 
 torch = pytest.importorskip(
     "torch", reason="the PyTorch reference needs torch: pip install -e '.[torch]'"
@@ -19,28 +20,63 @@ torch = pytest.importorskip(
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import torch_reference as tr  # noqa: E402  (only once torch is known to be importable)
 
-TOLERANCE = 1e-4  # relative to each output's magnitude (floor 1): float32 rounding only
-DELAY = 8  # the simulated receiver's 80 ms fix latency at 100 Hz
+TOLERANCE = 1e-5  # relative to each output's magnitude (floor 1): float32 rounding only
+LATENCIES = [0.0, 0.085]  # s: none, and a fix age between prediction steps (interpolated)
 
 
-@pytest.mark.parametrize("delay", [0, DELAY])
-def test_outputs_agree_with_jaxfuse(model, params, delay):
-    """Scan and streaming outputs over 20 cycles with missing epochs and NaN components,
-    with and without the delayed-fix comparison."""
-    report = tr.check_equality(model.clone(gnss_delay_steps=delay), params)
+@pytest.mark.parametrize("latency", LATENCIES)
+def test_outputs_agree_with_jaxfuse(model, params, latency):
+    """Scan and streaming outputs over 20 cycles with missing epochs, fixes whose flags
+    deny geometry, NaN components and uneven steps, with and without fix latency."""
+    report = tr.check_equality(model, params, latency=latency)
     assert set(report) >= {"predicted", "updated", "validity_logits", "gain",
                            "streaming_updated", "streaming_gain"}
     worst = {name: d["rel"] for name, d in report.items() if d["rel"] > TOLERANCE}
     assert not worst, tr.format_report(report)
 
 
-def test_loss_and_gradient_agree_with_jaxfuse(model, params):
-    batch = synthetic_drive(num_cycles=6, batch=3)
+def test_the_check_covers_latency_and_the_geometry_gate():
+    """The check's inputs hold what the filter must handle: fixes without geometry among
+    available epochs, fix ages between steps and beyond the cycle."""
+    gnss = tr.check_cycles(latency=0.085).gnss
+    flagged = gnss.available & ~np.asarray(schema.usable(gnss))
+    assert flagged.any()
+    assert (gnss.latency % 0.01 > 1e-4).any() and (gnss.latency > 0.2).any()
+    assert not tr.check_cycles(latency=0.0).gnss.latency.any()
+
+
+@pytest.mark.parametrize("latency", LATENCIES)
+def test_loss_and_gradient_agree_with_jaxfuse(model, params, latency):
+    """Loss terms and the gradient on an un-augmented batch, some of whose fixes deny
+    their geometry (validity and gain terms count usable epochs only)."""
+    batch = tr.with_receiver_flags(synthetic_drive(num_cycles=6, batch=3), latency)
     loss_config = tiny.get_config().loss
-    report = tr.check_loss_equality(model.clone(gnss_delay_steps=DELAY), params, loss_config,
-                                    batch)
+    report = tr.check_loss_equality(model, params, loss_config, batch)
     worst = {name: d["rel"] for name, d in report.items() if d["rel"] > TOLERANCE}
     assert not worst, tr.format_report(report)
+
+
+def test_usable_matches_schema():
+    gnss = tr.check_cycles(latency=0.085).gnss
+    np.testing.assert_array_equal(tr.usable(tr.to_torch(gnss)).numpy(),
+                                  np.asarray(schema.usable(gnss)))
+
+
+@pytest.mark.parametrize("latency", [0.0, 0.003, 0.085, 0.2, 0.5, -1.0, float("nan")])
+def test_state_at_fix_matches_schema(latency):
+    """The interpolation against schema.state_at_fix, headings crossing +-pi included."""
+    rng = np.random.default_rng(0)
+    predicted = rng.normal(0, 1, (5, 20, 4)).astype(np.float32)
+    predicted[..., 3] = np.pi - 0.01 + 0.002 * np.arange(20)  # wraps within the cycle
+    predicted[..., 3] = (predicted[..., 3] + np.pi) % (2 * np.pi) - np.pi
+    start = rng.normal(0, 1, (5, 4)).astype(np.float32)
+    dt = rng.uniform(0.008, 0.012, (5, 20)).astype(np.float32)
+    ages = np.full(5, latency, np.float32)
+    want = np.asarray(schema.state_at_fix(start, predicted, dt, ages))
+    got = tr.state_at_fix(*tr.to_torch((start, predicted, dt, ages))).numpy()
+    diff = want - got
+    diff[..., 3] = (diff[..., 3] + np.pi) % (2 * np.pi) - np.pi
+    np.testing.assert_allclose(diff, 0.0, atol=1e-5)
 
 
 def test_weights_round_trip(model, params):

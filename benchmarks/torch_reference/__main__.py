@@ -1,0 +1,51 @@
+"""The equality check of the PyTorch reference against jaxfuse at a config's sizes.
+
+    python benchmarks/torch_reference [--config configs/paper.py] [--segments 4]
+    (or, from benchmarks/: python -m torch_reference ...)
+"""
+
+import argparse
+import sys
+from pathlib import Path
+
+BENCHMARKS = Path(__file__).resolve().parents[1]
+# Run as a folder, Python puts this package's own folder first on sys.path, where its
+# modules would shadow top-level names (training, model): import it from benchmarks/.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    sys.path[0] = str(BENCHMARKS)
+elif str(BENCHMARKS) not in sys.path:
+    sys.path.insert(0, str(BENCHMARKS))
+
+import common  # noqa: E402
+import jax  # noqa: E402
+import torch  # noqa: E402
+
+import torch_reference as tr  # noqa: E402
+from jaxfuse import nets  # noqa: E402
+
+
+def main():
+    parser = argparse.ArgumentParser(prog="torch_reference", description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default=common.DEFAULT_CONFIG,
+                        help="a config file (path[:argument], as train.py's --config)")
+    parser.add_argument("--segments", type=int, default=4, help="segments in the loss check")
+    parser.add_argument("--latency", type=float, default=tr.LATENCY,
+                        help="fix latency of the check's inputs, s (0.5 to 1.5 times it)")
+    args = parser.parse_args()
+    config = common.load_config(args.config)
+    model = nets.make_model(config.model)
+    params = tr.perturbed_params(model)
+    from jaxfuse.sim import datasets
+
+    batch = datasets.generate_split(config.data, "train_short", 0, args.segments)
+    print(f"config {args.config}, latency {args.latency} s, torch {torch.__version__}, "
+          f"jax {jax.__version__}")
+    print("outputs, 20 cycles of 20 predictions (missing epochs, fixes without geometry, "
+          "NaN components):")
+    print(tr.format_report(tr.check_equality(model, params, latency=args.latency)))
+    print(f"loss and gradient, {args.segments} simulated 5 s segments (not augmented):")
+    print(tr.format_report(tr.check_loss_equality(model, params, config.loss, batch)))
+
+
+if __name__ == "__main__":
+    main()

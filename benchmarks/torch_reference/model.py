@@ -1,0 +1,481 @@
+"""The learned filter in PyTorch: jaxfuse's physics and schema functions, the four
+networks, and the recurrence of :mod:`jaxfuse.filter` (streaming step and run).
+
+Tensors are ``[..., R, C]`` for one cycle and ``[..., N, R, C]`` for many, the leading
+``...`` nothing (one vehicle) or ``[B]`` (torch's LSTM cells take at most one batch axis);
+the jaxfuse NamedTuples hold torch tensors. Units are jaxfuse's (SI).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import NamedTuple
+
+import jax
+import numpy as np
+import torch
+from torch import nn
+
+from jaxfuse import filter as jf
+from jaxfuse import nets, schema
+
+_HEADING = 3
+# I_g: satellites, 4 log std, DOP (each with a presence flag), the solution type one-hot,
+# which components of z are present, and the message flag.
+GNSS_INPUT_DIM = 2 + 2 * schema.STATE_DIM + 2 + schema.NUM_SOLUTION_TYPES + schema.STATE_DIM + 1
+
+
+def default_device() -> torch.device:
+    """CUDA when this torch build sees a GPU, else the CPU."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for queued kernels (CUDA runs asynchronously), so a timer sees finished work."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def to_torch(tree, device: torch.device | str = "cpu"):
+    """Every array leaf of a pytree (numpy or jax) as a torch tensor with the same dtype."""
+    # A copy: jax arrays read back as read-only numpy, which torch will not share.
+    return jax.tree.map(lambda a: torch.as_tensor(np.array(a), device=device), tree)
+
+
+def to_numpy(tree):
+    """Every torch tensor leaf of a pytree as a numpy array."""
+    return jax.tree.map(lambda t: t.detach().cpu().numpy(), tree)
+
+
+# --- jaxfuse.physics and jaxfuse.schema ---------------------------------------------------
+
+
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
+    """Angles (rad) wrapped to [-pi, pi), any shape (``physics.wrap_angle``; torch's
+    remainder is the floored one, like jnp's ``%``)."""
+    return torch.remainder(angle + math.pi, 2.0 * math.pi) - math.pi
+
+
+def _with_wrapped_heading(state_like: torch.Tensor) -> torch.Tensor:
+    return torch.cat([state_like[..., :_HEADING], wrap_angle(state_like[..., _HEADING:])], -1)
+
+
+def state_difference(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """pi(X_a, X_b): ``[..., 4]`` differences, heading wrapped (``physics.state_difference``)."""
+    return _with_wrapped_heading(a - b)
+
+
+def rollout(state: torch.Tensor, u: torch.Tensor, dt: torch.Tensor) -> torch.Tensor:
+    """R motion steps in closed form (``physics.rollout``).
+
+    Args:
+      state: ``[..., 4]`` state before the window (m, m, m/s, rad).
+      u: ``[..., R, 3]`` controls [v, a, omega] (m/s, m/s^2, rad/s).
+      dt: ``[..., R]`` seconds.
+
+    Returns:
+      ``[..., R, 4]`` the state after each step, heading wrapped.
+    """
+    speed = state[..., 2:3] + torch.cumsum(u[..., 1] * dt, dim=-1)
+    heading = state[..., 3:4] + torch.cumsum(u[..., 2] * dt, dim=-1)
+    heading_before = torch.cat([state[..., 3:4], heading[..., :-1]], dim=-1)
+    travel = u[..., 0] * dt
+    x = state[..., 0:1] + torch.cumsum(torch.cos(heading_before) * travel, dim=-1)
+    y = state[..., 1:2] + torch.cumsum(torch.sin(heading_before) * travel, dim=-1)
+    return torch.stack([x, y, speed, wrap_angle(heading)], dim=-1)
+
+
+def gated_update(x_pred: torch.Tensor, o: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """X_upd = X_pred + sigmoid(o) r, heading wrapped (``physics.gated_update``), ``[..., 4]``."""
+    return _with_wrapped_heading(x_pred + torch.sigmoid(o) * r)
+
+
+def innovation_features(r: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """What FusionNet reads of the innovation (``nets.innovation_features``): tanh(r / c)
+    and log(1 + |r| / c), ``[..., 4] -> [..., 8]``."""
+    return torch.cat([torch.tanh(r / c), torch.log1p(r.abs() / c)], dim=-1)
+
+
+def control_from_frames(frames: schema.SensorFrames) -> torch.Tensor:
+    """u = [chassis speed, chassis forward acceleration, IMU gz], ``[..., R, 3]``."""
+    return torch.stack(
+        [
+            frames.chassis[..., schema.CHASSIS_SPEED],
+            frames.chassis[..., schema.CHASSIS_ACCEL_FORWARD],
+            frames.imu[..., schema.IMU_GZ],
+        ],
+        dim=-1,
+    )
+
+
+def state_at_fix(start: torch.Tensor, predicted: torch.Tensor, dt: torch.Tensor,
+                 latency: torch.Tensor) -> torch.Tensor:
+    """The predicted state ``latency`` s before the epoch (``schema.state_at_fix``): linear
+    interpolation between the cycle's states, heading along the short arc, latencies
+    beyond the cycle clipped to its start (NaN or negative: 0).
+
+    Args:
+      start: ``[..., 4]`` the state the cycle's predictions started from.
+      predicted: ``[..., R, 4]`` the cycle's predictions; dt: ``[..., R]`` s.
+      latency: ``[...]`` the fix's age at the epoch, s.
+
+    Returns:
+      ``[..., 4]``.
+    """
+    states = torch.cat([start[..., None, :], predicted], dim=-2)  # [..., R + 1, 4]
+    # Age of each state at the epoch: the sum of the later steps' dt, decreasing to 0.
+    later = torch.flip(torch.cumsum(torch.flip(dt, [-1]), dim=-1), [-1])
+    age = torch.cat([later, torch.zeros_like(later[..., :1])], dim=-1)
+    wanted = torch.minimum(torch.clamp_min(torch.nan_to_num(latency, nan=0.0), 0.0), age[..., 0])
+    # Index i with age[i] >= wanted >= age[i + 1].
+    upper = (age[..., 1:] >= wanted[..., None]).sum(-1)
+    i = torch.clamp(upper, 0, age.shape[-1] - 2)
+
+    def take(a, j):
+        return torch.gather(a, -1, j[..., None])[..., 0]
+
+    span = take(age, i) - take(age, i + 1)
+    positive = span > 0
+    frac = torch.where(positive, (take(age, i) - wanted) / torch.where(positive, span, 1.0), 0.0)
+
+    def state(j):
+        index = j[..., None, None].expand(*j.shape, 1, states.shape[-1])
+        return torch.gather(states, -2, index)[..., 0, :]
+
+    older, newer = state(i), state(i + 1)
+    return _with_wrapped_heading(older + frac[..., None] * state_difference(newer, older))
+
+
+def usable(gnss: schema.GnssEpochs) -> torch.Tensor:
+    """``schema.usable``: a message whose flags do not deny its geometry (DOP >= 99 or
+    fewer than 4 satellites deny it; an unreported, NaN, value does not), ``[...]`` bool."""
+    no_geometry = (gnss.dop >= schema.NO_GEOMETRY_DOP) | (
+        gnss.num_satellites < schema.MIN_FIX_SATELLITES)
+    return gnss.available & ~no_geometry
+
+
+def _present(value: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    present = torch.isfinite(value)
+    return torch.where(present, value, 0.0), present.float()
+
+
+def gnss_quality_inputs(gnss: schema.GnssEpochs, solution_types: torch.Tensor) -> torch.Tensor:
+    """I_g (``nets.gnss_quality_inputs``), ``[..., GNSS_INPUT_DIM]`` (22) from epochs ``[...]``.
+
+    Args:
+      gnss: epochs of torch tensors.
+      solution_types: ``[NUM_SOLUTION_TYPES]`` arange; comparing with it is jax's
+        ``one_hot``, whose row for UNKNOWN (-1) is all zeros.
+    """
+    # jaxfuse's own input scales, so the two cannot drift apart.
+    sats, sats_present = _present(gnss.num_satellites / nets._SATELLITE_SCALE)
+    # torch.clamp_min keeps NaN, like jnp.maximum, so an unreported std stays absent.
+    log_std, std_present = _present(torch.log10(torch.clamp_min(gnss.std, 1e-4)))
+    dop, dop_present = _present(gnss.dop / nets._DOP_SCALE)
+    solution = (gnss.solution_type[..., None] == solution_types).float()
+    z_present = torch.isfinite(gnss.z).float()
+    return torch.cat(
+        [
+            sats[..., None],
+            sats_present[..., None],
+            log_std,
+            std_present,
+            dop[..., None],
+            dop_present[..., None],
+            solution,
+            z_present,
+            gnss.available.float()[..., None],
+        ],
+        dim=-1,
+    )
+
+
+# --- jaxfuse.nets -------------------------------------------------------------------------
+
+
+class MLP(nn.Module):
+    """Linear -> ReLU -> Dropout per hidden layer; optionally also one hidden activation
+    (before its dropout), as ``nets.MLP``."""
+
+    def __init__(self, in_features: int, hidden, dropout: float, tap: int | None = None):
+        super().__init__()
+        widths = (in_features, *hidden)
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
+        self.dropout = nn.Dropout(round(dropout * 256) / 256)  # nets.ByteDropout's rate
+        self.tap = tap
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        tapped = None
+        for i, layer in enumerate(self.layers):
+            x = torch.relu(layer(x))
+            if i == self.tap:
+                tapped = x
+            x = self.dropout(x)
+        return x, tapped
+
+
+class MotionNet(nn.Module):
+    """Normalised frames ``[..., 16]`` -> (delta u ``[..., 3]``, Q ``[..., F]``)."""
+
+    def __init__(self, hidden, feature_layer: int, dropout: float):
+        super().__init__()
+        self.mlp = MLP(schema.IMU_DIM + schema.CHASSIS_DIM, hidden, dropout, tap=feature_layer)
+        self.out = nn.Linear(hidden[-1], schema.CONTROL_DIM)
+        nn.init.zeros_(self.out.weight)  # nets.MotionNet: the untrained model dead-reckons
+
+    def forward(self, frame: torch.Tensor):
+        x, q = self.mlp(frame)
+        return self.out(x), q
+
+
+def _lstm_cell(in_features: int, hidden: int) -> nn.LSTMCell:
+    """jaxfuse's FusedLSTMCell as a torch cell: its only bias lives in ``bias_hh``; the
+    input-side bias is kept at zero and frozen so training does not add a second one."""
+    cell = nn.LSTMCell(in_features, hidden)
+    with torch.no_grad():
+        cell.bias_ih.zero_()
+    cell.bias_ih.requires_grad_(False)
+    return cell
+
+
+def _lstm(cell: nn.LSTMCell, carry, x: torch.Tensor):
+    """One step with a jaxfuse carry (c, h) (torch's cells take and return (h, c))."""
+    c, h = carry
+    h, c = cell(x, (h, c))
+    return (c, h), h
+
+
+class MeasurementNet(nn.Module):
+    """Four dense layers and an LSTM cell: input ``[..., 38]`` -> R ``[..., Dm]``."""
+
+    def __init__(self, in_features: int, hidden, lstm: int, dropout: float):
+        super().__init__()
+        self.mlp = MLP(in_features, hidden, dropout)
+        self.cell = _lstm_cell(hidden[-1], lstm)
+
+    def forward(self, carry, x: torch.Tensor):
+        x, _ = self.mlp(x)
+        return _lstm(self.cell, carry, x)
+
+
+class MeasurementClassifier(nn.Module):
+    """R ``[..., Dm]`` -> validity logits ``[..., 3]`` (position, speed, heading)."""
+
+    def __init__(self, in_features: int, hidden: int):
+        super().__init__()
+        self.hidden = nn.Linear(in_features, hidden)
+        self.out = nn.Linear(hidden, 3)
+
+    def forward(self, feature: torch.Tensor) -> torch.Tensor:
+        return self.out(torch.relu(self.hidden(feature)))
+
+
+class FusionNet(nn.Module):
+    """Encoder, LSTM cell, decoder and output: ``[..., Dm + m F + 8]`` -> o ``[..., 4]``."""
+
+    def __init__(self, in_features: int, encoder: int, lstm: int, decoder, dropout: float,
+                 gain_logit_init: float):
+        super().__init__()
+        self.encoder = MLP(in_features, (encoder,), dropout)
+        self.cell = _lstm_cell(encoder, lstm)
+        self.decoder = MLP(lstm, decoder, dropout)
+        self.out = nn.Linear(decoder[-1], schema.STATE_DIM)
+        nn.init.zeros_(self.out.weight)
+        nn.init.constant_(self.out.bias, gain_logit_init)
+
+    def forward(self, carry, x: torch.Tensor):
+        x, _ = self.encoder(x)
+        carry, h = _lstm(self.cell, carry, x)
+        h, _ = self.decoder(h)
+        return carry, self.out(h)
+
+
+class TorchFusionModel(nn.Module):
+    """The four networks, the fixed input scales and the filter's static settings.
+
+    Attributes:
+      frame_scale: ``[16]`` buffer, the IMU then chassis divisors.
+      innovation_scale: ``[4]`` buffer, c of ``eq:inno`` (m, m, m/s, rad).
+      motion_window: m, motion features FusionNet reads.
+    """
+
+    def __init__(self, model: nets.FusionModel):
+        super().__init__()
+        frame_dim = schema.IMU_DIM + schema.CHASSIS_DIM
+        feature = model.motion_hidden[model.motion_feature_layer]
+        self.motion_window = model.motion_window
+        self.motion_feature_dim = feature
+        scales = (*model.imu_scale, *model.chassis_scale)
+        self.register_buffer("frame_scale", torch.tensor(scales, dtype=torch.float32))
+        self.register_buffer(
+            "innovation_scale", torch.tensor(model.innovation_scale, dtype=torch.float32)
+        )
+        self.register_buffer("solution_types", torch.arange(schema.NUM_SOLUTION_TYPES))
+        self.motion_net = MotionNet(model.motion_hidden, model.motion_feature_layer, model.dropout)
+        self.measurement_net = MeasurementNet(frame_dim + GNSS_INPUT_DIM, model.measurement_hidden,
+                                              model.measurement_lstm, model.dropout)
+        self.classifier = MeasurementClassifier(model.measurement_lstm, model.classifier_hidden)
+        self.fusion_net = FusionNet(
+            model.measurement_lstm + model.motion_window * feature + nets.INNOVATION_FEATURES,
+            model.fusion_encoder,
+            model.fusion_lstm,
+            model.fusion_decoder,
+            model.dropout,
+            model.gain_logit_init,
+        )
+
+    def frame_inputs(self, imu: torch.Tensor, chassis: torch.Tensor) -> torch.Tensor:
+        """imu ``[..., 6]`` and chassis ``[..., 10]`` divided by their scales, ``[..., 16]``."""
+        return torch.cat([imu, chassis], dim=-1) / self.frame_scale
+
+    def gnss_inputs(self, gnss: schema.GnssEpochs) -> torch.Tensor:
+        return gnss_quality_inputs(gnss, self.solution_types)
+
+    def measure(self, carry, x: torch.Tensor):
+        """MeasurementNet and the classifier: (carry, R ``[..., Dm]``, logits ``[..., 3]``)."""
+        carry, feature = self.measurement_net(carry, x)
+        return carry, feature, self.classifier(feature)
+
+    def fuse(self, carry, feature: torch.Tensor, window: torch.Tensor,
+             innovation: torch.Tensor):
+        """FusionNet on R ``[..., Dm]``, the window ``[..., m, F]`` and the innovation
+        features ``[..., 8]`` (:func:`innovation_features`)."""
+        x = torch.cat([feature, window.flatten(-2), innovation], dim=-1)
+        return self.fusion_net(carry, x)
+
+
+# --- jaxfuse.filter -----------------------------------------------------------------------
+
+
+class Prepared(NamedTuple):
+    """The per-frame work of one or more cycles, which needs no carried state.
+
+    Attributes:
+      u_hat: ``[..., R, 3]`` corrected controls u + delta u.
+      dt: ``[..., R]`` seconds.
+      q: ``[..., R, F]`` motion features.
+      measurement_input: ``[..., 38]`` the epoch's frame (normalised) and I_g.
+      z: ``[..., 4]`` the fix.
+      usable: ``[...]`` bool, :func:`usable`: the epochs the filter updates with.
+      latency: ``[...]`` the fix's age, s.
+    """
+
+    u_hat: torch.Tensor
+    dt: torch.Tensor
+    q: torch.Tensor
+    measurement_input: torch.Tensor
+    z: torch.Tensor
+    usable: torch.Tensor
+    latency: torch.Tensor
+
+
+def prepare(tm: TorchFusionModel, frames: schema.SensorFrames, gnss: schema.GnssEpochs):
+    """MotionNet and the GNSS inputs of cycles ``[..., R]`` (one) or ``[..., N, R]`` (many)."""
+    x = tm.frame_inputs(frames.imu, frames.chassis)
+    delta_u, q = tm.motion_net(x)
+    u_hat = control_from_frames(frames) + delta_u  # eq:apply_res
+    measurement_input = torch.cat([x[..., -1, :], tm.gnss_inputs(gnss)], dim=-1)
+    return Prepared(u_hat, frames.dt, q, measurement_input, gnss.z, usable(gnss), gnss.latency)
+
+
+def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
+    """The recurrent part of ``jf.cycle``: rollout, the fix's innovation against the state
+    at its measurement time, networks, gated update; epochs that are not usable hold both
+    LSTMs and get no update.
+
+    Returns:
+      (the next :class:`jaxfuse.filter.FilterCarry`, :class:`jaxfuse.filter.FilterOutputs`).
+    """
+    predicted = rollout(carry.state, p.u_hat, p.dt)
+    x_pred = predicted[..., -1, :]
+    window = torch.cat([carry.motion_window, p.q], dim=-2)[..., -tm.motion_window :, :]
+
+    x_measured = state_at_fix(carry.state, predicted, p.dt, p.latency)
+    available = p.usable[..., None]
+    observed = available & torch.isfinite(p.z)
+    z = torch.where(observed, p.z, x_measured)  # unobserved components: zero innovation
+    r = state_difference(z, x_measured)
+    innovation = innovation_features(r, tm.innovation_scale)
+
+    measurement_lstm, feature, logits = tm.measure(carry.measurement_lstm, p.measurement_input)
+    fusion_lstm, o = tm.fuse(carry.fusion_lstm, feature, window, innovation)
+    x_upd = torch.where(available, gated_update(x_pred, o, r), x_pred)
+
+    def hold(new, old):
+        return tuple(torch.where(available, n, o_) for n, o_ in zip(new, old, strict=True))
+
+    next_carry = jf.FilterCarry(
+        state=x_upd,
+        motion_window=window,
+        measurement_lstm=hold(measurement_lstm, carry.measurement_lstm),
+        fusion_lstm=hold(fusion_lstm, carry.fusion_lstm),
+    )
+    gain = torch.where(available, torch.sigmoid(o), 0.0)
+    return next_carry, jf.FilterOutputs(predicted, x_upd, logits, gain)
+
+
+def init_carry(tm: TorchFusionModel, initial_state: torch.Tensor) -> jf.FilterCarry:
+    """The carry of a filter starting at ``initial_state`` ``[..., 4]`` (zeros elsewhere)."""
+    state = initial_state.to(torch.float32)
+    batch = state.shape[:-1]
+
+    def zeros(*shape):
+        return torch.zeros(*batch, *shape, device=state.device)
+
+    return jf.FilterCarry(
+        state=state,
+        motion_window=zeros(tm.motion_window, tm.motion_feature_dim),
+        measurement_lstm=(zeros(tm.measurement_net.cell.hidden_size),) * 2,
+        fusion_lstm=(zeros(tm.fusion_net.cell.hidden_size),) * 2,
+    )
+
+
+def cycle(tm: TorchFusionModel, carry: jf.FilterCarry, inputs: jf.CycleInputs):
+    """One cycle (``jf.cycle``): frames ``[..., R, ...]`` and one epoch ``[...]``."""
+    return recur(tm, carry, prepare(tm, inputs.frames, inputs.gnss))
+
+
+def run(tm: TorchFusionModel, carry: jf.FilterCarry, cycles: schema.Cycles):
+    """N cycles in a Python loop (``jf.run``), in the mode ``tm`` is in.
+
+    Args:
+      tm: the model (``.train()`` for dropout).
+      carry: the starting carry, batch shape ``[...]``.
+      cycles: frames ``[..., N, R, ...]`` and epochs ``[..., N]``.
+
+    Returns:
+      (the final carry, :class:`jaxfuse.filter.FilterOutputs` with an ``[..., N]`` axis).
+    """
+    prepared = prepare(tm, cycles.frames, cycles.gnss)
+    axis = cycles.frames.dt.dim() - 2
+    outputs = []
+    for n in range(cycles.frames.dt.shape[axis]):
+        carry, out = recur(tm, carry, Prepared(*(t.select(axis, n) for t in prepared)))
+        outputs.append(out)
+    return carry, jf.FilterOutputs(*(torch.stack(ts, dim=axis) for ts in zip(*outputs,
+                                                                             strict=True)))
+
+
+def _evaluating(tm: TorchFusionModel, fn):
+    """``fn(tm, carry, inputs)`` as ``(carry, inputs) -> ...`` in evaluation mode, no
+    autograd."""
+
+    @torch.no_grad()
+    def call(carry: jf.FilterCarry, inputs):
+        if tm.training:
+            tm.eval()
+        return fn(tm, carry, inputs)
+
+    return call
+
+
+def make_step(tm: TorchFusionModel):
+    """``step(carry, cycle_inputs) -> (carry, outputs)`` for online use: one cycle, batch 1
+    (inputs without a batch axis), evaluation mode, no autograd."""
+    return _evaluating(tm, cycle)
+
+
+def make_run(tm: TorchFusionModel):
+    """``run(carry, cycles) -> (carry, outputs)`` in evaluation mode, no autograd."""
+    return _evaluating(tm, run)
