@@ -80,6 +80,8 @@ def get_augment_config() -> ml_collections.ConfigDict:
     a.outlier_prob = 0.01
     a.outlier_range_m = (20.0, 5000.0)
     a.outlier_good_flags = 0.5
+    # Where a filter that has run for a while may be: metres, a few tenths of m/s, ~2 deg.
+    a.initial_error_std = (2.0, 2.0, 0.3, 0.03)
     return a
 
 

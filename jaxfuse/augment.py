@@ -17,6 +17,13 @@ simulated or logged data set shows too rarely; training makes both common:
   satellites, low DOP, where the segment reports those fields). Their validity labels
   follow from the truth, so the losses teach the gain to refuse them.
 
+* **Starts off the truth.** A filter that has run for a while is never exactly at the
+  truth, but every training segment begins there; over 5 s, dead reckoning from the
+  truth beats all but perfect fixes, which teaches gains that trust no receiver. Each
+  segment's filter starts ``initial_error_std`` (x, y, v, psi) away from the truth, so
+  the first epochs already reward using the fixes. The losses still compare with the
+  truth.
+
 Everything is a pure function of the batch and a key (the train step's, a function of
 the step), so a resumed run sees the same augmented batches.
 """
@@ -103,11 +110,25 @@ def inject_outliers(gnss: schema.GnssEpochs, key: chex.PRNGKey, prob: float,
     )
 
 
+def perturbed_starts(initial_state: chex.Array, key: chex.PRNGKey,
+                     std: tuple[float, float, float, float]) -> chex.Array:
+    """Filter starts ``[B, 4]``: the true initial states plus normal errors of ``std``
+    (m, m, m/s, rad), heading wrapped."""
+    noise = jax.random.normal(key, initial_state.shape) * jnp.asarray(std, jnp.float32)
+    start = initial_state + noise
+    return start.at[..., 3].set(jnp.mod(start[..., 3] + jnp.pi, 2.0 * jnp.pi) - jnp.pi)
+
+
 def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
-                  config: ml_collections.ConfigDict) -> schema.Drive:
-    """Both randomisations on a training batch ``[B, ...]`` (``config.augment``)."""
-    mask_key, outlier_key = jax.random.split(key)
+                  config: ml_collections.ConfigDict) -> tuple[schema.Drive, chex.Array]:
+    """The randomisations on a training batch ``[B, ...]`` (``config.augment``).
+
+    Returns:
+      (the batch with its receiver reports randomised, the filter starts ``[B, 4]``).
+    """
+    mask_key, outlier_key, start_key = jax.random.split(key, 3)
     gnss = mask_quality(batch.gnss, mask_key, config.mask_prob, config.all_absent_prob)
     gnss = inject_outliers(gnss, outlier_key, config.outlier_prob,
                            tuple(config.outlier_range_m), config.outlier_good_flags)
-    return batch._replace(gnss=gnss)
+    starts = perturbed_starts(batch.initial_state, start_key, tuple(config.initial_error_std))
+    return batch._replace(gnss=gnss), starts

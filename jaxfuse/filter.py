@@ -25,11 +25,14 @@ The outer recurrence is a ``lax.scan`` over cycles. R is static per compiled fun
 
 Epochs with no GNSS message, and fixes whose own flags say there is no geometry
 (:func:`jaxfuse.schema.has_geometry`: the stale and dead-reckoned fixes receivers emit
-in tunnels): the update is skipped (X_upd = X_pred) and *both* LSTMs hold
-their state, as if the epoch never happened; the motion window still advances, since
-the motion did happen. A component of z that is NaN is unobserved: its innovation is zero,
-so its gated correction is zero. Missing values are replaced before any arithmetic, so no
-NaN reaches a value or a gradient.
+in tunnels): the fix is not used and *both* LSTMs hold their state, as if the epoch
+never happened; the motion window still advances, since the motion did happen. A
+component of z that is NaN is unobserved: its innovation is zero, so its gated correction
+is zero. The speed is the exception (not in the paper): where no usable GNSS speed
+exists, the chassis measures it (the MotionNet-corrected control speed of the epoch's
+frame), so the speed state does not drift with the integrated acceleration through an
+outage; FusionNet's gain weighs it like any measurement. Missing values are replaced
+before any arithmetic, so no NaN reaches a value or a gradient.
 
 Typical use::
 
@@ -78,14 +81,18 @@ class FilterOutputs(NamedTuple):
       predicted: ``[R, 4]`` state after each prediction step.
       updated: ``[4]`` state after the update (= predicted[-1] without a message).
       validity_logits: ``[3]`` MeasurementClassifier logits (position, speed, heading).
-      gain: ``[4]`` w = sigmoid(o), zero where the epoch was skipped (no message, or no
-        geometry by its flags).
+      gain: ``[4]`` w = sigmoid(o) of each measured component, zero where nothing
+        measured it (no message, no geometry by its flags, or a component the receiver
+        does not report).
+      measurement: ``[4]`` z of the update: the fix's components, the chassis speed where
+        no usable GNSS speed exists, NaN where nothing was measured.
     """
 
     predicted: chex.Array
     updated: chex.Array
     validity_logits: chex.Array
     gain: chex.Array
+    measurement: chex.Array
 
 
 class CycleInputs(NamedTuple):
@@ -209,9 +216,15 @@ def _update(
 
     x_measured = schema.state_at_fix(carry.state, predicted, frames.dt, gnss.latency)
     available = schema.usable(gnss)
-    observed = available & jnp.isfinite(gnss.z)
-    z = jnp.where(observed, gnss.z, x_measured)  # unobserved components: zero innovation
-    r = physics.innovation(z, x_measured)
+    from_gnss = available & jnp.isfinite(gnss.z)
+    # Where no usable GNSS speed exists (outages, tunnels, receivers without Doppler) the
+    # chassis measures the speed: its corrected control speed, compared with X_pred now.
+    from_chassis = jnp.zeros(4, bool).at[2].set(~from_gnss[2])
+    observed = from_gnss | from_chassis
+    reference = jnp.where(from_gnss, x_measured, x_pred)
+    z = jnp.where(from_gnss, gnss.z, reference)  # unobserved components: zero innovation
+    z = jnp.where(from_chassis, u_hat[-1, 0], z)
+    r = physics.innovation(z, reference)
     c = jnp.asarray(model.innovation_scale, jnp.float32)
     innovation = nets.innovation_features(r, c)
 
@@ -228,7 +241,7 @@ def _update(
         method="fuse",
         rngs=None if deterministic else {"dropout": dropout_rng},
     )
-    x_upd = jnp.where(available, physics.gated_update(x_pred, o, r), x_pred)
+    x_upd = physics.gated_update(x_pred, o, r)  # r = 0 where nothing was measured
 
     def hold(new, old):
         return jax.tree.map(lambda n, o_: jnp.where(available, n, o_), new, old)
@@ -239,8 +252,9 @@ def _update(
         measurement_lstm=hold(meas_lstm, carry.measurement_lstm),
         fusion_lstm=hold(fusion_lstm, carry.fusion_lstm),
     )
-    gain = jnp.where(available, jax.nn.sigmoid(o), 0.0)
-    return next_carry, FilterOutputs(predicted, x_upd, logits, gain)
+    gain = jnp.where(observed, jax.nn.sigmoid(o), 0.0)
+    measurement = jnp.where(observed, z, jnp.nan)
+    return next_carry, FilterOutputs(predicted, x_upd, logits, gain, measurement)
 
 
 # Cycles whose input features are computed together: big enough for efficient batched

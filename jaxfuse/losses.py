@@ -100,7 +100,7 @@ def validity_loss(logits: chex.Array, labels: chex.Array, available: chex.Array)
     return jnp.where(available, ce, 0.0)
 
 
-def gain_validity_loss(gain: chex.Array, labels: chex.Array, available: chex.Array):
+def gain_validity_loss(gain: chex.Array, labels: chex.Array, measured: chex.Array):
     """Cross entropy of the gain w against the validity of each measured component.
 
     Not in the paper. On our simulator the end-to-end loss alone drives every gain to
@@ -112,15 +112,16 @@ def gain_validity_loss(gain: chex.Array, labels: chex.Array, available: chex.Arr
 
     Args:
       gain: ``[N, 4]`` w = sigmoid(o); labels: ``[N, 3]`` from :func:`validity_labels`
-        (position, speed, heading); available: ``[N]`` bool.
+        of the measurements the update used (position, speed, heading); measured:
+        ``[N, 4]`` bool, the components a measurement corrected.
 
     Returns:
-      ``[N]``, zero on epochs with no message.
+      ``[N]``, zero where nothing was measured.
     """
     target = jnp.stack([labels[:, 0], labels[:, 0], labels[:, 1], labels[:, 2]], axis=-1)
     w = jnp.clip(gain, 1e-6, 1.0 - 1e-6)
-    ce = -(target * jnp.log(w) + (1.0 - target) * jnp.log1p(-w)).sum(axis=-1)
-    return jnp.where(available, ce, 0.0)
+    ce = -(target * jnp.log(w) + (1.0 - target) * jnp.log1p(-w))
+    return jnp.where(measured, ce, 0.0).sum(axis=-1)
 
 
 def absolute_loss(
@@ -137,8 +138,15 @@ def total_loss(
     drive: schema.Drive,
     config: ml_collections.ConfigDict,
     gain: chex.Array | None = None,
+    start_state: chex.Array | None = None,
+    measurement: chex.Array | None = None,
 ) -> LossTerms:
     """``eq:total_loss`` l = sum_k d_k + sum_n e_n + sum_n f_n for one segment.
+
+    The validity labels compare each fix with the truth when it was measured
+    (:func:`jaxfuse.schema.fix_truth`): a fix 100 ms old at 25 m/s is 2.5 m behind the
+    car and still a perfect fix. The absolute loss compares each update with the truth
+    at its epoch.
 
     Args:
       outputs_predicted: ``[N, R, 4]`` the filter's predictions.
@@ -148,6 +156,11 @@ def total_loss(
       config: ``config.loss``: alpha, beta, huber_delta, validity_thresholds and the
         weights of the three terms (1, 1, 1 in the paper) and of the gain supervision.
       gain: ``[N, 4]`` the filter's gains, for :func:`gain_validity_loss` (None: 0).
+      start_state: ``[4]`` the state the filter started from, if not the truth
+        ``drive.initial_state`` (training starts it off the truth).
+      measurement: ``[N, 4]`` the z each update used (the filter's output; NaN where
+        nothing was measured), whose validity the gains are supervised on; default: the
+        fixes, on usable epochs.
 
     Returns:
       :class:`LossTerms`.
@@ -155,7 +168,8 @@ def total_loss(
     num_cycles, r, _ = outputs_predicted.shape
     predicted = outputs_predicted.reshape(num_cycles * r, schema.STATE_DIM)
     # Each cycle's first prediction steps from the previous update (or the start state).
-    cycle_start = jnp.concatenate([drive.initial_state[None], outputs_updated[:-1]], axis=0)
+    first = drive.initial_state if start_state is None else start_state
+    cycle_start = jnp.concatenate([first[None], outputs_updated[:-1]], axis=0)
     start = jnp.concatenate([cycle_start[:, None], outputs_predicted[:, :-1]], axis=1)
     start = start.reshape(num_cycles * r, schema.STATE_DIM)
 
@@ -163,13 +177,17 @@ def total_loss(
         predicted, start, drive.truth, drive.initial_state, config.alpha, config.huber_delta
     )
     truth_at_epochs = schema.epoch_truth(drive)
-    labels = validity_labels(drive.gnss.z, truth_at_epochs, config.validity_thresholds)
+    truth_at_fixes = schema.fix_truth(drive)
+    labels = validity_labels(drive.gnss.z, truth_at_fixes, config.validity_thresholds)
     # Fixes whose flags deny their geometry are skipped by the filter like missing epochs.
     usable = schema.usable(drive.gnss)
     e = validity_loss(validity_logits, labels, usable)
     f = absolute_loss(outputs_updated, truth_at_epochs, config.beta, config.huber_delta)
+    if measurement is None:
+        measurement = jnp.where(usable[:, None], drive.gnss.z, jnp.nan)
     g = jnp.zeros(()) if gain is None else gain_validity_loss(
-        gain, labels, usable).sum()
+        gain, validity_labels(measurement, truth_at_fixes, config.validity_thresholds),
+        jnp.isfinite(measurement)).sum()
     relative, validity, absolute = d.sum(), e.sum(), f.sum()
     total = (
         config.relative_weight * relative

@@ -418,6 +418,20 @@ def epoch_truth(drive: Drive) -> chex.Array:
     return drive.truth[..., r - 1 :: r, :]
 
 
+def fix_truth(drive: Drive) -> chex.Array:
+    """True state when each epoch's fix was measured (``gnss.latency`` before the epoch's
+    step, interpolated like :func:`state_at_fix`), ``[..., N, 4]``: what a fix is to be
+    compared with. With latency 0 this is :func:`epoch_truth`."""
+    r = predictions_per_update(drive)
+    n = drive.gnss.available.shape[-1]
+    lead = drive.truth.shape[:-2]
+    truth = drive.truth.reshape(*lead, n, r, STATE_DIM)
+    starts = jnp.concatenate([jnp.asarray(drive.initial_state)[..., None, :],
+                              truth[..., :-1, -1, :]], axis=-2)
+    dt = jnp.asarray(drive.frames.dt).reshape(*lead, n, r)
+    return state_at_fix(starts, truth, dt, jnp.asarray(drive.gnss.latency))
+
+
 def decimate_gnss(drive: Drive, factor: int) -> Drive:
     """Keep every ``factor``-th epoch so the update rate drops by ``factor``.
 

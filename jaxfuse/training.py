@@ -78,22 +78,29 @@ def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
     )
 
 
-def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=None):
-    """:class:`jaxfuse.losses.LossTerms` of the filter on one segment."""
-    carry = jf.init_carry(model, drive.initial_state)
+def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=None,
+                 start_state=None):
+    """:class:`jaxfuse.losses.LossTerms` of the filter on one segment, started from
+    ``start_state`` ``[4]`` (default: the truth, ``drive.initial_state``)."""
+    start = drive.initial_state if start_state is None else start_state
+    carry = jf.init_carry(model, start)
     _, out = jf.run(model, params, carry, schema.drive_cycles(drive), dropout_rng)
     return losses.total_loss(
-        out.predicted, out.updated, out.validity_logits, drive, loss_config, out.gain
+        out.predicted, out.updated, out.validity_logits, drive, loss_config, out.gain, start,
+        out.measurement,
     )
 
 
-def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None):
-    """Mean :class:`LossTerms` over a batch of segments (leading axis)."""
+def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None,
+               starts=None):
+    """Mean :class:`LossTerms` over a batch of segments (leading axis); ``starts``
+    ``[B, 4]``: the filters' initial states (default: the truth)."""
     size = batch.truth.shape[0]
     keys = None if dropout_rng is None else jax.random.split(dropout_rng, size)
+    starts = batch.initial_state if starts is None else starts
     terms = jax.vmap(
-        lambda drive, key: segment_loss(model, params, drive, loss_config, key)
-    )(batch, keys)
+        lambda drive, key, start: segment_loss(model, params, drive, loss_config, key, start)
+    )(batch, keys, starts)
     return jax.tree.map(jnp.mean, terms)
 
 
@@ -105,12 +112,13 @@ def make_train_step(model, optimizer, loss_config, seed: int,
 
     def train_step(state: TrainState, batch: schema.Drive):
         rng = jax.random.fold_in(jax.random.key(seed), state.step)
+        starts = None
         if augment_config is not None:
             rng, augment_key = jax.random.split(rng)
-            batch = augment.augment_batch(batch, augment_key, augment_config)
+            batch, starts = augment.augment_batch(batch, augment_key, augment_config)
 
         def loss_fn(params):
-            terms = batch_loss(model, params, batch, loss_config, rng)
+            terms = batch_loss(model, params, batch, loss_config, rng, starts)
             return terms.total, terms
 
         grads, terms = jax.grad(loss_fn, has_aux=True)(state.params)

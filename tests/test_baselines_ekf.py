@@ -173,11 +173,11 @@ def test_gate_rejects_an_outlier_and_keeps_good_components():
         solution_type=jnp.array(int(schema.SolutionType.SINGLE)), available=jnp.array(True),
         latency=jnp.array(0.0),
     )
-    x, _, accepted, _ = ekf.update(params, x_pred, cov, gnss)
+    x, _, accepted, _, _ = ekf.update(params, x_pred, cov, gnss)
     np.testing.assert_array_equal(accepted, [True, False, True, True])
     assert abs(float(x[1]) - 20.0) < 1e-3  # uncorrelated prior: y untouched
     assert 10.0 < float(x[0]) < 10.3
-    x_open, _, accepted_open, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
+    x_open, _, accepted_open, _, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
     assert accepted_open.all() and float(x_open[1]) > 30.0
 
 
@@ -279,16 +279,16 @@ def test_geometry_gate_rejects_fixes_flagged_as_not_measured(dop, sats):
     cov = jnp.diag(jnp.array([0.25, 0.25, 0.01, 1e-4]))
     gnss = _epoch([10.3, 20.2, 5.05, 0.1], dop, sats, std=0.01)  # "RTK fixed, 1 cm"
     tuned = ekf.tuned_initial_params()
-    x, cov_after, accepted, rejected = ekf.update(tuned, x_pred, cov, gnss,
+    x, cov_after, accepted, rejected, _ = ekf.update(tuned, x_pred, cov, gnss,
                                                   rejected=jnp.full(4, 100.0))
     assert not accepted.any()
     np.testing.assert_allclose(x, x_pred, atol=1e-6)
     np.testing.assert_array_equal(rejected, 100.0)  # neither counted nor a reset
     np.testing.assert_allclose(cov_after, cov, atol=1e-7)
-    x_paper, _, accepted_paper, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
+    x_paper, _, accepted_paper, _, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
     assert accepted_paper.all() and float(x_paper[0]) > 10.2
     # Unreported flags (NaN) do not count against a fix.
-    _, _, accepted_nan, _ = ekf.update(tuned, x_pred, cov, _epoch([10.3, 20.2, 5.05, 0.1],
+    _, _, accepted_nan, _, _ = ekf.update(tuned, x_pred, cov, _epoch([10.3, 20.2, 5.05, 0.1],
                                                                   np.nan, np.nan))
     assert accepted_nan.all()
 
@@ -355,7 +355,7 @@ def test_reset_does_not_take_a_speed_that_disagrees_with_the_chassis():
     x_pred = jnp.array([0.0, 0.0, 5.0, 0.1])
     cov = jnp.diag(jnp.array([0.01, 0.01, 0.001, 1e-5]))
     gnss = _epoch([30.0, 0.0, 14.0, 0.1], 1.0)
-    x, _, accepted, _ = ekf.update(params, x_pred, cov, gnss, rejected=jnp.full(4, 30.0),
+    x, _, accepted, _, _ = ekf.update(params, x_pred, cov, gnss, rejected=jnp.full(4, 30.0),
                                    speed_reference=jnp.array(5.2))
     np.testing.assert_array_equal(accepted, [True, True, False, True])  # x: a reset
     assert float(x[0]) > 29.0 and abs(float(x[2]) - 5.0) < 0.3
@@ -428,3 +428,134 @@ def test_gate_timeout_resets_to_plausible_fixes_only(dop, recovers):
     error = np.abs(np.asarray(out.updated[:, 0]) - np.asarray(gnss.z[:, 0]))
     assert error[10] > 50.0  # gated out at first
     assert (error[-1] < 0.5) == recovers
+
+
+def _logger_drive(num_cycles=300, sigma=0.5, seed=21):
+    """A logger reporting no std, DOP, satellites or solution type, with white noise of
+    ``sigma`` m on position (0.1 m/s, 0.02 rad on speed and heading), fixes every 0.2 s,
+    and dead reckoning with a 2 % speed scale error and a 0.01 rad/s gyro bias."""
+    drive = synthetic_drive(num_cycles, r=20, seed=seed)
+    chassis, imu = drive.frames.chassis.copy(), drive.frames.imu.copy()
+    chassis[..., schema.CHASSIS_SPEED] *= 1.02  # dead reckoning that drifts
+    imu[..., schema.IMU_GZ] += 0.01
+    drive = drive._replace(frames=drive.frames._replace(chassis=chassis, imu=imu))
+    truth = np.asarray(schema.epoch_truth(drive))
+    rng = np.random.default_rng(seed)
+    z = truth + rng.normal(0, 1, truth.shape) * np.float32([sigma, sigma, 0.1, 0.02])
+    nan = np.full(num_cycles, np.nan, np.float32)
+    return drive._replace(gnss=drive.gnss._replace(
+        z=z.astype(np.float32), std=np.full(z.shape, np.nan, np.float32), dop=nan,
+        num_satellites=nan, available=np.ones(num_cycles, bool),
+        solution_type=np.full(num_cycles, int(schema.SolutionType.UNKNOWN), np.int32)))
+
+
+def _estimated_sigma(params, carry, gnss):
+    prior = ekf.measurement_variance(params, jax.tree.map(lambda a: a[-1], gnss))
+    return np.sqrt(np.asarray(ekf.adaptive_variance(params, carry.noise, prior)))
+
+
+def test_adaptive_noise_converges_to_the_noise_of_a_receiver_reporting_no_std(jitted_run):
+    """From the fallback's 5 m, the adaptive estimate finds the logger's 0.5 m within a
+    factor 1.5, and the filter then beats the one with the fixed fallback."""
+    drive = _logger_drive()
+    params = ekf.tuned_initial_params()
+    assert float(params.adaptive_noise) == 1.0
+    carry, out = jitted_run(params, ekf.init_carry(params, drive.initial_state),
+                            _cycles(drive))
+    sigma = _estimated_sigma(params, carry, drive.gnss)
+    assert np.all((sigma[:2] > 0.5 / 1.5) & (sigma[:2] < 0.5 * 1.5)), sigma
+    assert np.all(np.isfinite(np.asarray(out.covariance)))
+    fixed = params._replace(adaptive_noise=jnp.zeros(()))
+    _, out_fixed = jitted_run(fixed, ekf.init_carry(fixed, drive.initial_state),
+                              _cycles(drive))
+    truth = np.asarray(schema.epoch_truth(drive))[150:, :2]
+    def rmse(o):
+        return np.sqrt(np.mean((np.asarray(o.updated)[150:, :2] - truth) ** 2))
+    assert rmse(out) < 0.8 * rmse(out_fixed), (rmse(out), rmse(out_fixed))
+    # Differentiable: the soft-gated loss has finite gradients for its parameters.
+    loss = fit_ekf.make_loss(default.get_loss_config(), gate_softness=1.0)
+    batched = jax.tree.map(lambda a: np.asarray(a)[None, :60], drive)
+    batched = batched._replace(frames=jax.tree.map(lambda a: np.asarray(a)[None, :1200],
+                                                   drive.frames),
+                               truth=np.asarray(drive.truth)[None, :1200])
+    grads = jax.jit(jax.grad(loss))(params, batched)
+    for name in ("log_adaptive_epochs", "log_adaptive_prior", "log_adaptive_floor"):
+        assert np.all(np.isfinite(getattr(grads, name)))
+    assert np.abs(grads.log_adaptive_epochs[:2]).sum() > 0
+
+
+def test_adaptive_noise_ignores_a_gated_outlier(jitted_run):
+    """A single 500 m outlier is gated out and leaves the noise estimate as it was before
+    it (the other components take their sample as usual)."""
+    drive = _logger_drive(num_cycles=201)
+    z = drive.gnss.z.copy()
+    z[200, 0] += 500.0
+    spiked = drive._replace(gnss=drive.gnss._replace(z=z))
+    params = ekf.tuned_initial_params()
+    before, _ = jitted_run(params, ekf.init_carry(params, drive.initial_state),
+                           jax.tree.map(lambda a: a[:200], _cycles(drive)))
+    carry, out = jitted_run(params, ekf.init_carry(params, drive.initial_state),
+                            _cycles(spiked))
+    assert not bool(out.accepted[200, 0]) and bool(out.accepted[200, 1])
+    for after, then in zip(carry.noise, before.noise, strict=True):
+        np.testing.assert_allclose(after[0], then[0], rtol=1e-6)
+        assert float(after[1]) != float(then[1]) or float(after[1]) == 0.0
+    sigma = _estimated_sigma(params, carry, spiked.gnss)
+    assert sigma[0] < 0.75, sigma
+
+
+def test_adaptive_noise_leaves_reported_std_and_the_paper_ekf_as_they_were(jitted_run):
+    """Where the receiver reports a std, adaptation changes nothing; the paper's EKF has
+    it off and uses its fallback std as it is."""
+    drive = synthetic_drive(80, seed=22)  # reports 0.5 everywhere
+    on = ekf.tuned_initial_params()
+    off = on._replace(adaptive_noise=jnp.zeros(()))
+    carry, out_on = jitted_run(on, ekf.init_carry(on, drive.initial_state), _cycles(drive))
+    _, out_off = jitted_run(off, ekf.init_carry(off, drive.initial_state), _cycles(drive))
+    np.testing.assert_array_equal(out_on.updated, out_off.updated)
+    np.testing.assert_array_equal(out_on.covariance, out_off.covariance)
+    np.testing.assert_array_equal(carry.noise.weight, 0.0)
+
+    paper = ekf.paper_params()
+    assert float(paper.adaptive_noise) == 0.0
+    logger = _logger_drive(num_cycles=80)
+    fallback = np.broadcast_to(np.exp(np.asarray(paper.log_fallback_std)), logger.gnss.z.shape)
+    explicit = logger._replace(gnss=logger.gnss._replace(std=fallback.astype(np.float32)))
+    _, out_nan = jitted_run(paper, ekf.init_carry(paper, logger.initial_state), _cycles(logger))
+    _, out_explicit = jitted_run(paper, ekf.init_carry(paper, logger.initial_state),
+                                 _cycles(explicit))
+    np.testing.assert_allclose(out_nan.updated, out_explicit.updated, rtol=1e-6, atol=1e-6)
+
+
+def test_adaptive_noise_is_finite_batched_on_garbage():
+    drive = synthetic_drive(30, seed=23, batch=2)
+    z = drive.gnss.z.copy()
+    z[0, 5] = 1e30
+    z[1, 7, :2] = -3e38
+    std = np.full(z.shape, np.nan, np.float32)
+    std[1, 10] = np.inf
+    drive = drive._replace(gnss=drive.gnss._replace(z=z, std=std))
+    params = ekf.tuned_initial_params()
+
+    def one(initial_state, cycles):
+        return ekf.run(params, ekf.init_carry(params, initial_state), cycles)
+
+    carry, out = jax.jit(jax.vmap(one))(jnp.asarray(drive.initial_state), _cycles(drive))
+    for leaf in jax.tree.leaves((carry, out)):
+        assert np.all(np.isfinite(np.asarray(leaf, np.float32)))
+
+
+def test_legacy_params_record_loads_with_adaptive_defaults(tmp_path):
+    from jaxfuse import integrity
+
+    params = ekf.tuned_initial_params()
+    arrays = {k: np.asarray(v) for k, v in params._asdict().items()
+              if k not in ekf.ADAPTIVE_FIELDS}
+    path = tmp_path / "old.json"
+    integrity.write_json_record(path, ekf.LEGACY_FORMAT, arrays, {})
+    loaded = ekf.load_params(path)
+    for a, b in zip(params, loaded, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(integrity.DamagedFileError):
+        ekf.load_params(path)

@@ -19,7 +19,8 @@ def _run(model, params, drive, jit=True):
 
 def test_zero_networks_give_dead_reckoning_and_half_gain(model, zero_params, drive):
     """With all-zero parameters delta_u = 0 and o = 0, so the cycle is the plain motion
-    model followed by X_upd = X_pred + 0.5 r (eq:fuse by hand)."""
+    model followed by X_upd = X_pred + 0.5 r (eq:fuse by hand); without a fix the chassis
+    speed is the speed's measurement."""
     _, out = _run(model, zero_params, drive)
     cycles = schema.drive_cycles(drive)
     u = schema.control_from_frames(cycles.frames)
@@ -30,9 +31,9 @@ def test_zero_networks_give_dead_reckoning_and_half_gain(model, zero_params, dri
         x_pred = predicted[-1]
         if drive.gnss.available[n]:
             r = physics.innovation(drive.gnss.z[n], x_pred)
-            expected = physics.gated_update(x_pred, jnp.zeros(4), r)
         else:
-            expected = x_pred
+            r = jnp.zeros(4).at[2].set(u[n, -1, 0] - x_pred[2])
+        expected = physics.gated_update(x_pred, jnp.zeros(4), r)
         np.testing.assert_allclose(out.updated[n], expected, atol=1e-4)
         state = out.updated[n]
 
@@ -64,7 +65,8 @@ def test_streaming_equals_scan(model, params, drive, jitted_run):
 @pytest.mark.parametrize("factor", [1, 2, 5], ids=["R20", "R40", "R100"])
 def test_update_rates_share_the_same_predictions_without_gnss(model, params, factor):
     """R is static per compile: a 5 Hz model runs at 2.5 Hz and 1 Hz. With no messages the
-    prediction chain must not depend on how it is cut into cycles."""
+    predicted position and heading must not depend on how the drive is cut into cycles
+    (the speed is measured by the chassis once per cycle, so it does)."""
     drive = synthetic_drive(num_cycles=20, seed=3)
     silent = drive._replace(gnss=drive.gnss._replace(available=np.zeros(20, bool)))
     _, reference = _run(model, params, silent)
@@ -72,8 +74,10 @@ def test_update_rates_share_the_same_predictions_without_gnss(model, params, fac
     assert schema.predictions_per_update(decimated) == 20 * factor
     _, out = _run(model, params, decimated)
     assert out.predicted.shape == (20 // factor, 20 * factor, 4)
+    kept = [0, 1, 3]
     np.testing.assert_allclose(
-        out.predicted.reshape(-1, 4), reference.predicted.reshape(-1, 4), atol=1e-4
+        out.predicted.reshape(-1, 4)[:, kept], reference.predicted.reshape(-1, 4)[:, kept],
+        atol=1e-4,
     )
 
 
@@ -88,7 +92,9 @@ def test_lower_update_rates_use_the_gnss_they_keep(model, params, factor):
     np.testing.assert_array_less(0.0, np.abs(out.updated - out.predicted[:, -1]).sum(-1))
 
 
-def test_missing_epoch_skips_update_and_holds_lstms(model, params, drive):
+def test_missing_epoch_skips_the_fix_and_holds_lstms(model, params, drive):
+    """No message: position and heading are predicted only, the chassis measures the
+    speed, and both LSTMs hold."""
     cycles = schema.drive_cycles(drive)
     one = jax.tree.map(lambda a: a[:1], cycles)
     one = one._replace(
@@ -97,8 +103,11 @@ def test_missing_epoch_skips_update_and_holds_lstms(model, params, drive):
     carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
     carry = carry._replace(fusion_lstm=(jnp.ones(16), jnp.ones(16)))
     final, out = jf.run(model, params, carry, one)
-    np.testing.assert_array_equal(out.updated[0], out.predicted[0, -1])
-    np.testing.assert_array_equal(out.gain, 0.0)
+    np.testing.assert_array_equal(out.updated[0, [0, 1, 3]], out.predicted[0, -1, [0, 1, 3]])
+    np.testing.assert_array_equal(out.gain[0, [0, 1, 3]], 0.0)
+    assert 0.0 < float(out.gain[0, 2]) < 1.0
+    chassis_speed = schema.control_from_frames(one.frames)[0, -1, 0]
+    np.testing.assert_allclose(out.measurement[0, 2], chassis_speed, rtol=1e-2)
     for held, before in zip(
         (*final.measurement_lstm, *final.fusion_lstm),
         (*carry.measurement_lstm, *carry.fusion_lstm),
@@ -260,7 +269,11 @@ def test_fixes_without_geometry_are_skipped(model, params, drive):
     sats[5] = 3.0
     flagged = drive._replace(gnss=gnss._replace(dop=dop, num_satellites=sats))
     _, out = _run(model, params, flagged)
-    assert np.all(np.asarray(out.gain)[[2, 3, 5]] == 0.0)
+    flagged_epochs = [2, 3, 5]
+    assert np.all(np.asarray(out.gain)[flagged_epochs][:, [0, 1, 3]] == 0.0)
+    # Their speed is the chassis's, as on an epoch with no message.
+    assert np.all(np.asarray(out.measurement)[flagged_epochs, 2]
+                  != np.asarray(drive.gnss.z)[flagged_epochs, 2])
     _, silent = _run(model, params, flagged._replace(gnss=flagged.gnss._replace(
         available=np.asarray(gnss.available) & ~np.isin(np.arange(10), [2, 3, 5]))))
     np.testing.assert_allclose(out.updated, silent.updated, atol=1e-5)

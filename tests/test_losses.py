@@ -84,6 +84,7 @@ def test_total_loss_is_zero_for_a_perfect_filter_and_sums_terms():
 def test_gain_validity_loss_hand_computed():
     gain = jnp.array([[0.9, 0.9, 0.5, 0.2], [0.3, 0.3, 0.3, 0.3]])
     labels = jnp.array([[1.0, 0.0, 1.0], [0.0, 0.0, 0.0]])  # position ok, speed bad, heading ok
-    loss = losses.gain_validity_loss(gain, labels, jnp.array([True, False]))
+    measured = jnp.array([[True, True, True, True], [False, False, True, False]])
+    loss = losses.gain_validity_loss(gain, labels, measured)
     expected = -(2 * np.log(0.9) + np.log(0.5) + np.log(0.2))
-    np.testing.assert_allclose(loss, [expected, 0.0], rtol=1e-5)
+    np.testing.assert_allclose(loss, [expected, -np.log(0.7)], rtol=1e-5)

@@ -64,8 +64,8 @@ def test_fixes_without_geometry_get_no_gain(shipped):
     z[25:35, :2] = z[24, :2]  # stale: the last good fix repeated while the car moves on
     flagged = drive._replace(gnss=drive.gnss._replace(dop=dop, num_satellites=sats, z=z))
     _, out = _positions(shipped, flagged)
-    gain = np.asarray(out.gain)
-    assert gain[25:35].max() < 0.05 and gain[45:50].max() < 0.05
+    fix_gain = np.asarray(out.gain)[:, [0, 1, 3]]  # the speed there is the chassis's
+    assert fix_gain[25:35].max() < 0.05 and fix_gain[45:50].max() < 0.05
 
 
 def test_a_damaged_export_is_refused(tmp_path, shipped):

@@ -119,7 +119,8 @@ def test_garbage_fixes_keep_the_state_finite_and_bounded(name, methods, clean, e
     if name == "learned":
         gain = np.asarray(outputs.gain)
         assert np.all((gain >= 0) & (gain <= 1))
-        assert np.all(gain[~drive.gnss.available] == 0)
+        # Without a message only the chassis-measured speed gets a gain.
+        assert np.all(gain[~drive.gnss.available][:, [0, 1, 3]] == 0)
 
 
 def test_a_whole_drive_of_garbage_keeps_the_learned_state_finite(methods, clean):

@@ -42,7 +42,7 @@ def uninterrupted(data, tmp_path_factory):
 
 def _params_equal(a, b):
     return all(
-        np.array_equal(np.asarray(x), np.asarray(y))
+        np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True)
     )
 

@@ -16,12 +16,23 @@ Noise model
   sigma^2 = (inflation * std)^2 + floor^2 (smooth, so the floor has a gradient).
   Floors and inflations are indexed by ``solution_type + 1`` (UNKNOWN, NONE, SINGLE,
   DGNSS, RTK_FLOAT, RTK_FIXED).
+* Adaptive noise (``params.adaptive_noise``): where the receiver reports no std, one
+  fixed fallback cannot serve a logger in open sky (~0.5 m) and in an urban canyon (tens
+  of metres), so the variance is estimated from the innovations instead (covariance
+  matching, Mohamed & Schwarz 1999; Sage-Husa): per component a forgetting-weighted mean
+  of r_i^2 - P_ii (prior P) over the epochs that passed the gate, blended with the
+  fallback variance above as a prior worth ``exp(log_adaptive_prior)`` epochs that fades
+  with the same forgetting, floored at ``exp(log_adaptive_floor)^2``. Forgetting factor
+  exp(-1 / tau) per sample, tau = ``exp(log_adaptive_epochs)`` epochs. The estimate uses
+  the epochs before the current one (an outlier cannot raise its own variance into the
+  gate), and a sample's r^2 is clipped at the gate, so gated outliers and resets never
+  enter it. Reported std keeps the inflation/floor model.
 * Each component i is gated on its normalised innovation r_i^2 / S_ii against
   ``gate[i]`` (a chi-square(1) quantile): rejected components are not updated.
 
 The paper's EKF (:func:`paper_params`) has inflation 1, a negligible floor and the gate
 open (1e12), and compares each fix with the current prediction; the tuned EKF switches
-gating, floors and inflation on and has its noise fitted on the training split
+gating, floors, inflation and adaptive noise on and has its noise fitted on the training split
 (:mod:`jaxfuse.baselines.fit_ekf`). Same code, other params. The tuned EKF's params also
 switch on (see :class:`EkfParams`): latency compensation from each epoch's
 ``gnss.latency`` (data, per epoch), the geometry gate (a fix whose own flags say it was
@@ -40,7 +51,8 @@ symmetric positive definite.
 
 During fitting the hard gate (a step function, zero gradient) is replaced by a soft one,
 ``gate_softness`` > 0: the component's variance is divided by
-sigmoid((gate - r^2/S) / softness), which tends to the hard gate as softness -> 0.
+sigmoid((gate - r^2/S) / softness), which tends to the hard gate as softness -> 0; the
+same sigmoid weighs each epoch's sample of the adaptive noise estimate.
 """
 
 from __future__ import annotations
@@ -104,6 +116,15 @@ class EkfParams(NamedTuple):
         integrates the chassis' acceleration, whose grade and bias errors make it drift
         by tens of m/s in a long tunnel otherwise. A switch, not fitted.
       log_chassis_speed_std: ``[]`` log std of that speed measurement (m/s), fitted.
+      adaptive_noise: ``[]`` 1.0: where the receiver reports no std the measurement
+        variance is estimated from the innovations (see the module docstring); 0.0: the
+        fallback std is used as it is (the paper's EKF). A switch, not fitted.
+      log_adaptive_epochs: ``[4]`` log time constant tau of that estimate's exponential
+        forgetting, in accepted epochs (25: 5 s at 5 Hz), fitted.
+      log_adaptive_prior: ``[4]`` log weight, in epochs, of the fallback variance as the
+        estimate's prior (it fades like any sample), fitted.
+      log_adaptive_floor: ``[4]`` log of the smallest std the estimate may reach (m, m,
+        m/s, rad), fitted.
     """
 
     log_process_std: chex.Array
@@ -117,15 +138,35 @@ class EkfParams(NamedTuple):
     geometry_gate: chex.Array
     chassis_speed: chex.Array
     log_chassis_speed_std: chex.Array
+    adaptive_noise: chex.Array
+    log_adaptive_epochs: chex.Array
+    log_adaptive_prior: chex.Array
+    log_adaptive_floor: chex.Array
+
+
+class AdaptiveNoise(NamedTuple):
+    """The running innovation statistics of the adaptive noise estimate, ``[4]`` each.
+
+    Attributes:
+      total: forgetting-weighted sum of the samples r_i^2 - P_ii.
+      weight: forgetting-weighted number of samples.
+      prior: the fallback prior's remaining weight (epochs).
+    """
+
+    total: chex.Array
+    weight: chex.Array
+    prior: chex.Array
 
 
 class EkfCarry(NamedTuple):
-    """Mean ``[4]``, covariance ``[4, 4]`` after the last update, and per component the
-    number of consecutive epochs whose plausible fix the gate rejected ``[4]``."""
+    """Mean ``[4]``, covariance ``[4, 4]`` after the last update, per component the
+    number of consecutive epochs whose plausible fix the gate rejected ``[4]``, and the
+    adaptive noise statistics (:class:`AdaptiveNoise`)."""
 
     state: chex.Array
     covariance: chex.Array
     rejected: chex.Array
+    noise: AdaptiveNoise
 
 
 class EkfOutputs(NamedTuple):
@@ -173,14 +214,19 @@ def paper_params() -> EkfParams:
         geometry_gate=jnp.zeros((), jnp.float32),
         chassis_speed=jnp.zeros((), jnp.float32),
         log_chassis_speed_std=jnp.log(jnp.asarray(0.3, jnp.float32)),
+        adaptive_noise=jnp.zeros((), jnp.float32),
+        log_adaptive_epochs=jnp.log(jnp.full((4,), 25.0, jnp.float32)),
+        log_adaptive_prior=jnp.log(jnp.full((4,), 2.0, jnp.float32)),
+        log_adaptive_floor=jnp.log(jnp.array([0.1, 0.1, 0.02, 0.002], jnp.float32)),
     )
 
 
 def tuned_initial_params() -> EkfParams:
     """The tuned EKF before fitting: the paper's noise plus gating at the chi-square(1)
     99.9 % quantile and a floor per component (what an engineer would set by hand: a few
-    decimetres, 5 cm/s, half a degree), the starting point of
-    :mod:`jaxfuse.baselines.fit_ekf`."""
+    decimetres, 5 cm/s, half a degree) and the adaptive noise for receivers reporting no
+    std (forgetting over 25 epochs, a prior of 2 epochs at the fallback, a floor of 10 cm,
+    2 cm/s, 0.1 degree), the starting point of :mod:`jaxfuse.baselines.fit_ekf`."""
     return paper_params()._replace(
         log_floor=_log_rows([0.3, 0.3, 0.05, 0.01]),
         gate=jnp.full((4,), CHI2_1DOF_999, jnp.float32),
@@ -188,6 +234,7 @@ def tuned_initial_params() -> EkfParams:
         compensate_latency=jnp.ones((), jnp.float32),
         geometry_gate=jnp.ones((), jnp.float32),
         chassis_speed=jnp.ones((), jnp.float32),
+        adaptive_noise=jnp.ones((), jnp.float32),
     )
 
 
@@ -239,15 +286,56 @@ def masked_update(
     return x, cov
 
 
+def std_reported(gnss: schema.GnssEpochs) -> chex.Array:
+    """``[4]`` bool: the receiver reported a usable std (finite, positive)."""
+    return jnp.isfinite(gnss.std) & (gnss.std > 0)
+
+
 def measurement_variance(params: EkfParams, gnss: schema.GnssEpochs) -> chex.Array:
     """sigma^2 of each component of one epoch, ``[4]``: fallback, inflation, floor."""
-    reported_ok = jnp.isfinite(gnss.std) & (gnss.std > 0)
-    std = jnp.where(reported_ok, gnss.std, jnp.exp(params.log_fallback_std))
+    std = jnp.where(std_reported(gnss), gnss.std, jnp.exp(params.log_fallback_std))
     std = jnp.clip(std, *STD_RANGE)
     row = jnp.clip(gnss.solution_type + 1, 0, NUM_TYPE_ROWS - 1)
     inflation = jnp.exp(params.log_inflation[row])
     floor = jnp.exp(params.log_floor[row])
     return (inflation * std) ** 2 + floor**2
+
+
+def init_noise(params: EkfParams) -> AdaptiveNoise:
+    """No samples yet: the estimate is the fallback prior."""
+    zeros = jnp.zeros(4, jnp.float32)
+    return AdaptiveNoise(zeros, zeros, jnp.exp(params.log_adaptive_prior) + zeros)
+
+
+def adaptive_variance(
+    params: EkfParams, noise: AdaptiveNoise, prior_variance: chex.Array
+) -> chex.Array:
+    """The adaptive estimate of the measurement variance ``[4]``: the samples' weighted
+    mean blended with ``prior_variance`` (the fallback model's), floored and bounded."""
+    weight = jnp.maximum(noise.prior + noise.weight, 1e-12)
+    estimate = (noise.prior * prior_variance + noise.total) / weight
+    floor = jnp.exp(2.0 * params.log_adaptive_floor)
+    return jnp.clip(jnp.maximum(estimate, floor), STD_RANGE[0] ** 2, STD_RANGE[1] ** 2)
+
+
+def update_noise(
+    params: EkfParams,
+    noise: AdaptiveNoise,
+    residual: chex.Array,
+    prior_cov_diag: chex.Array,
+    bound: chex.Array,
+    weight: chex.Array,
+) -> AdaptiveNoise:
+    """Add one epoch's samples r^2 - P_ii (r^2 clipped at ``bound``), each weighted by
+    ``weight`` in [0, 1] (0: no sample, the statistics stay as they are)."""
+    sample = jnp.minimum(residual**2, bound) - prior_cov_diag
+    decay = jnp.exp(-weight / jnp.exp(params.log_adaptive_epochs))
+    limit = STD_RANGE[1] ** 2 / (1.0 - jnp.exp(-1.0 / jnp.exp(params.log_adaptive_epochs)))
+    return AdaptiveNoise(
+        total=jnp.clip(decay * noise.total + weight * sample, -limit, limit),
+        weight=decay * noise.weight + weight,
+        prior=decay * noise.prior,
+    )
 
 
 def init_carry(params: EkfParams, initial_state: chex.Array) -> EkfCarry:
@@ -256,6 +344,7 @@ def init_carry(params: EkfParams, initial_state: chex.Array) -> EkfCarry:
         state=jnp.asarray(initial_state, jnp.float32),
         covariance=jnp.diag(jnp.exp(2.0 * params.log_initial_std)),
         rejected=jnp.zeros(4, jnp.float32),
+        noise=init_noise(params),
     )
 
 
@@ -322,7 +411,8 @@ def update(
     x_measured: chex.Array | None = None,
     rejected: chex.Array | None = None,
     speed_reference: chex.Array | None = None,
-) -> tuple[chex.Array, chex.Array, chex.Array, chex.Array]:
+    noise: AdaptiveNoise | None = None,
+) -> tuple[chex.Array, chex.Array, chex.Array, chex.Array, AdaptiveNoise]:
     """The gated, masked full-state update with one epoch.
 
     Which fixes count, in order (hard gate):
@@ -338,6 +428,10 @@ def update(
        Only credible rejections count; an accepted fix restarts the count, any other
        epoch leaves it as it is.
 
+    With ``params.adaptive_noise`` on, components whose std the receiver does not report
+    take their variance from ``noise`` (:func:`adaptive_variance`), and their in-gate
+    innovations (soft gate: weighted by the gate's sigmoid) update it.
+
     Args:
       params: :class:`EkfParams`.
       x_pred: ``[4]`` prior state.
@@ -350,13 +444,15 @@ def update(
       rejected: ``[4]`` consecutive credible, gated-out fixes so far (None: zeros).
       speed_reference: the chassis' speed at the epoch (m/s) for :func:`reset_credible`
         and as the stand-in speed measurement (``params.chassis_speed``); None: neither.
+      noise: the adaptive noise statistics so far (None: :func:`init_noise`).
 
     Returns:
       (posterior state ``[4]``, posterior covariance ``[4, 4]``, accepted ``[4]`` bool,
-      the updated rejection counts ``[4]``).
+      the updated rejection counts ``[4]``, the updated :class:`AdaptiveNoise`).
     """
     x_measured = x_pred if x_measured is None else x_measured
     rejected = jnp.zeros(4) if rejected is None else rejected
+    noise = init_noise(params) if noise is None else noise
     observed = gnss.available & jnp.isfinite(gnss.z)
     measured = observed & (schema.has_geometry(gnss) | (params.geometry_gate < 0.5))
     if speed_reference is not None:
@@ -366,17 +462,26 @@ def update(
     z = jnp.where(observed, gnss.z, x_measured)  # before any arithmetic: no NaN in gradients
     residual = physics.innovation(z, x_measured)
     variance = measurement_variance(params, gnss)
-    nis = residual**2 / (jnp.diagonal(cov) + variance)
+    adapt = (params.adaptive_noise > 0.5) & ~std_reported(gnss)
+    variance = jnp.where(adapt, adaptive_variance(params, noise, variance), variance)
+    prior_var = jnp.diagonal(cov)
+    nis = residual**2 / (prior_var + variance)
     credible = measured & reset_credible(gnss, speed_reference)
+    # The adaptive estimate's samples: in-gate innovations of unreported components.
+    sample_bound = params.gate * (prior_var + variance)
     if gate_softness is None:
         reset = credible & (rejected >= params.gate_timeout)
+        sample_weight = (measured & (nis <= params.gate)).astype(cov.dtype)
         # A reset takes the fix: the prior's variance of that component grows by r^2.
         cov = cov + jnp.diag(jnp.where(reset, residual**2, 0.0))
         accepted = measured & ((nis <= params.gate) | reset)
     else:
         weight = jax.nn.sigmoid((params.gate - nis) / gate_softness)
+        sample_weight = jnp.where(measured, weight, 0.0)
         variance = variance / jnp.maximum(weight, _MIN_GATE_WEIGHT)
         accepted = measured
+    noise = update_noise(params, noise, residual, prior_var, sample_bound,
+                         jnp.where(adapt, sample_weight, 0.0))
     rejected = jnp.where(accepted, 0.0, rejected + credible)
     mask = accepted
     if speed_reference is not None:
@@ -388,7 +493,7 @@ def update(
             jnp.where(stand_in, jnp.exp(2.0 * params.log_chassis_speed_std), variance[2]))
         mask = mask.at[2].set(mask[2] | stand_in)
     x, cov = masked_update(x_pred, cov, residual, variance, mask.astype(cov.dtype))
-    return _wrap_heading(x), cov, accepted, rejected
+    return _wrap_heading(x), cov, accepted, rejected, noise
 
 
 def cycle(
@@ -419,11 +524,11 @@ def cycle(
     at_fix = schema.state_at_fix(carry.state, predicted, inputs.frames.dt, inputs.gnss.latency)
     x_measured = jnp.where(params.compensate_latency > 0.5, at_fix, predicted[-1])
     speed_reference = inputs.frames.chassis[-1, schema.CHASSIS_SPEED]
-    x, cov, accepted, rejected = update(
+    x, cov, accepted, rejected, noise = update(
         params, predicted[-1], cov, inputs.gnss, gate_softness, x_measured, carry.rejected,
-        speed_reference,
+        speed_reference, carry.noise,
     )
-    return EkfCarry(x, cov, rejected), EkfOutputs(predicted, x, cov, accepted)
+    return EkfCarry(x, cov, rejected, noise), EkfOutputs(predicted, x, cov, accepted)
 
 
 def run(
@@ -448,7 +553,12 @@ def run(
                         cycles)
 
 
-FORMAT = "jaxfuse.ekf_params/2"
+FORMAT = "jaxfuse.ekf_params/3"
+# Version 2 lacked the adaptive noise fields; its records load with the tuned EKF's
+# defaults for them (:func:`tuned_initial_params`: adaptation on).
+LEGACY_FORMAT = "jaxfuse.ekf_params/2"
+ADAPTIVE_FIELDS = ("adaptive_noise", "log_adaptive_epochs", "log_adaptive_prior",
+                   "log_adaptive_floor")
 
 
 def save_params(params: EkfParams, path: str | os.PathLike, metadata: dict | None = None) -> None:
@@ -461,12 +571,25 @@ def save_params(params: EkfParams, path: str | os.PathLike, metadata: dict | Non
 def load_params(path: str | os.PathLike) -> EkfParams:
     """Read params written by :func:`save_params`.
 
+    A record of :data:`LEGACY_FORMAT` (no adaptive noise fields) gets the tuned EKF's
+    defaults for :data:`ADAPTIVE_FIELDS`.
+
     Raises:
       jaxfuse.integrity.DamagedFileError: the file is truncated, not JSON, of another
         format or version, misses a field, or its digest does not match (refit it).
       FileNotFoundError: no file.
     """
-    arrays = integrity.read_json_record(path, FORMAT)
+    try:
+        arrays = integrity.read_json_record(path, FORMAT)
+    except integrity.DamagedFileError as error:
+        try:
+            arrays = integrity.read_json_record(path, LEGACY_FORMAT)
+        except integrity.DamagedFileError as legacy_error:
+            # A legacy record that is itself damaged says so; anything else: the first.
+            legacy = "expected format" not in str(legacy_error)
+            raise (legacy_error if legacy else error) from None
+        defaults = tuned_initial_params()
+        arrays = {**{k: np.asarray(getattr(defaults, k)) for k in ADAPTIVE_FIELDS}, **arrays}
     missing = [k for k in EkfParams._fields if k not in arrays]
     if missing:
         raise integrity.DamagedFileError(path, f"missing params {missing}")

@@ -8,12 +8,13 @@ The EKF is differentiable JAX, so its noise parameters are fitted like a network
 EKF's updates against the truth at each epoch, averaged over epochs and segments. The
 hard gate has no gradient, so fitting uses the soft gate of :mod:`jaxfuse.baselines.ekf`
 (``gate_softness``); evaluation uses the hard one. Fitted: the process noise, the fallback
-std (for receivers reporting none), the chassis-speed stand-in's std, and the floor and
-inflation per solution type (UNKNOWN included); the gate thresholds (chi-square(1) 99.9 %),
-the switches and the initial covariance stay fixed. Minibatches alternate between the
-train_long and train_short splits and are drawn from a seeded generator, so the fit is
-reproducible from the command. The result is JSON (:func:`ekf.save_params`) with the
-loss history in its metadata.
+std (for receivers reporting none), the chassis-speed stand-in's std, the floor and
+inflation per solution type (UNKNOWN included), and the adaptive noise estimate's time
+constant, prior weight and floor (receivers reporting no std); the gate thresholds
+(chi-square(1) 99.9 %), the switches and the initial covariance stay fixed. Minibatches
+alternate between the train_long and train_short splits and are drawn from a seeded
+generator, so the fit is reproducible from the command. The result is JSON
+(:func:`ekf.save_params`) with the loss history in its metadata.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ from jaxfuse import losses, schema
 from jaxfuse.baselines import ekf, load_split
 
 FITTED = ("log_process_std", "log_fallback_std", "log_floor", "log_inflation",
-          "log_chassis_speed_std")
+          "log_chassis_speed_std", "log_adaptive_epochs", "log_adaptive_prior",
+          "log_adaptive_floor")
 
 
 class FitSettings(NamedTuple):

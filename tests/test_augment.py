@@ -1,0 +1,69 @@
+"""Training-time randomisation of the receiver's reports (jaxfuse.augment)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from configs import default
+from conftest import synthetic_drive
+from jaxfuse import augment, losses, schema
+
+
+def _batch(size=64, cycles=10):
+    return jax.tree.map(jnp.asarray, synthetic_drive(cycles, seed=4, batch=size))
+
+
+def test_masking_removes_whole_fields_per_segment_at_the_configured_rates():
+    gnss = augment.mask_quality(_batch(512).gnss, jax.random.key(0), 0.25, 0.15)
+    std_absent = np.isnan(np.asarray(gnss.std)).all(axis=(1, 2))
+    sats_absent = np.isnan(np.asarray(gnss.num_satellites)).all(axis=1)
+    type_absent = (np.asarray(gnss.solution_type) == int(schema.SolutionType.UNKNOWN)).all(1)
+    # Per segment a field is either wholly absent or wholly as reported.
+    assert np.all(np.isnan(np.asarray(gnss.std)).any(axis=(1, 2)) == std_absent)
+    expected = 0.15 + 0.85 * 0.25  # all at once, or this one alone
+    for absent in (std_absent, sats_absent, type_absent):
+        assert abs(absent.mean() - expected) < 0.06
+    everything = std_absent & sats_absent & type_absent & np.isnan(np.asarray(gnss.dop)).all(1)
+    assert everything.mean() > 0.12  # the logger pattern is common
+
+
+def test_outliers_are_far_and_claim_good_flags_where_reported():
+    batch = _batch(256)
+    gnss = augment.inject_outliers(batch.gnss, jax.random.key(1), 0.05, (20.0, 5000.0), 0.5)
+    moved = np.hypot(*(np.asarray(gnss.z) - np.asarray(batch.gnss.z))[..., :2].transpose(2, 0, 1))
+    hit = np.nan_to_num(moved) > 0
+    assert 0.03 < hit.sum() / np.asarray(batch.gnss.available).sum() < 0.07
+    assert moved[hit].min() >= 20.0 - 1e-3 and moved[hit].max() <= 5000.0 + 1e-2
+    claimed = hit & (np.asarray(gnss.solution_type) == int(schema.SolutionType.RTK_FIXED))
+    assert 0.35 < claimed.sum() / hit.sum() < 0.65
+    np.testing.assert_allclose(np.asarray(gnss.std)[claimed][:, :2], 0.02)
+
+
+def test_starts_are_off_the_truth_by_the_configured_spread():
+    initial = jnp.zeros((4000, 4))
+    starts = np.asarray(augment.perturbed_starts(initial, jax.random.key(2),
+                                                 (2.0, 2.0, 0.3, 0.03)))
+    np.testing.assert_allclose(starts.std(0), [2.0, 2.0, 0.3, 0.03], rtol=0.06)
+
+
+def test_augmentation_is_a_function_of_the_key():
+    config = default.get_augment_config()
+    batch = _batch(8)
+    a = augment.augment_batch(batch, jax.random.key(3), config)
+    b = augment.augment_batch(batch, jax.random.key(3), config)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_validity_labels_compare_a_late_fix_with_the_truth_when_it_was_measured():
+    """A perfect fix 100 ms old at ~8 m/s is 0.8 m behind the car at its epoch: valid."""
+    drive = synthetic_drive(10, seed=5)
+    late = drive._replace(gnss=drive.gnss._replace(
+        latency=np.full(10, 0.1, np.float32), available=np.ones(10, bool)))
+    at_fix = np.asarray(schema.fix_truth(late))
+    late = late._replace(gnss=late.gnss._replace(z=at_fix.astype(np.float32)))
+    thresholds = jnp.array([0.1, 0.05, 0.01])
+    labels = losses.validity_labels(late.gnss.z, schema.fix_truth(late), thresholds)
+    assert np.all(np.asarray(labels) == 1.0)
+    behind = np.hypot(*(at_fix - schema.epoch_truth(late))[:, :2].T)
+    np.testing.assert_allclose(behind, np.abs(schema.epoch_truth(late)[:, 2]) * 0.1, rtol=0.05)
