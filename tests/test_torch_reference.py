@@ -29,8 +29,8 @@ def test_outputs_agree_with_jaxfuse(model, params, latency):
     """Scan and streaming outputs over 20 cycles with missing epochs, fixes whose flags
     deny geometry, NaN components and uneven steps, with and without fix latency."""
     report = tr.check_equality(model, params, latency=latency)
-    assert set(report) >= {"predicted", "updated", "validity_logits", "gain",
-                           "streaming_updated", "streaming_gain"}
+    assert set(report) >= {"predicted", "updated", "validity_logits", "gain", "measurement",
+                           "streaming_updated", "streaming_gain", "streaming_measurement"}
     worst = {name: d["rel"] for name, d in report.items() if d["rel"] > TOLERANCE}
     assert not worst, tr.format_report(report)
 
@@ -48,12 +48,57 @@ def test_the_check_covers_latency_and_the_geometry_gate():
 @pytest.mark.parametrize("latency", LATENCIES)
 def test_loss_and_gradient_agree_with_jaxfuse(model, params, latency):
     """Loss terms and the gradient on an un-augmented batch, some of whose fixes deny
-    their geometry (validity and gain terms count usable epochs only)."""
+    their geometry (the validity term counts usable epochs only; the gain term the
+    measured components, the chassis speed included), labelled against the truth at
+    each fix's measurement time."""
     batch = tr.with_receiver_flags(synthetic_drive(num_cycles=6, batch=3), latency)
     loss_config = tiny.get_config().loss
     report = tr.check_loss_equality(model, params, loss_config, batch)
     worst = {name: d["rel"] for name, d in report.items() if d["rel"] > TOLERANCE}
     assert not worst, tr.format_report(report)
+
+
+def test_measurement_is_the_fix_or_the_chassis_speed(model, params):
+    """The measurement output: the fix's finite components on usable epochs, the cycle's
+    last corrected control speed where no usable GNSS speed exists, NaN elsewhere; gains
+    are zero exactly where nothing was measured."""
+    cycles = tr.check_cycles(latency=0.085)
+    tm = tr.from_jaxfuse(model, params)
+    initial = torch.tensor([1.0, -2.0, 10.0, 0.5])
+    torch_cycles = tr.to_torch(cycles)
+    _, out = tr.make_run(tm)(tr.init_carry(tm, initial), torch_cycles)
+    with torch.no_grad():
+        u_hat = tr.model.prepare(tm, torch_cycles.frames, torch_cycles.gnss).u_hat.numpy()
+    measurement, gain = out.measurement.numpy(), out.gain.numpy()
+    z, used = cycles.gnss.z, np.asarray(schema.usable(cycles.gnss))
+    from_gnss = used[:, None] & np.isfinite(z)
+    assert (~from_gnss[:, 2]).any() and (used & np.isnan(z[:, 2])).any()
+    np.testing.assert_array_equal(measurement[from_gnss], z[from_gnss])
+    chassis = ~from_gnss[:, 2]
+    np.testing.assert_array_equal(measurement[chassis, 2], u_hat[chassis, -1, 0])
+    measured = from_gnss.copy()
+    measured[:, 2] = True
+    np.testing.assert_array_equal(np.isfinite(measurement), measured)
+    assert (gain[~measured] == 0).all() and (gain[measured] > 0).all()
+
+
+def test_nan_positions_are_compared_exactly():
+    """A NaN on one side only fails any tolerance; NaN on both sides is no difference."""
+    a = np.array([[1.0, np.nan, 2.0, 0.0]])
+    same = tr.checks._differences("m", a, a.copy(), wrapped=True)["m"]
+    assert same == {"max_abs": 0.0, "rel": 0.0}
+    moved = tr.checks._differences("m", a, np.array([[1.0, 3.0, np.nan, 0.0]]), True)["m"]
+    assert moved["rel"] == np.inf
+
+
+@pytest.mark.parametrize("latency", LATENCIES)
+def test_fix_truth_matches_schema(latency):
+    batch = tr.with_receiver_flags(synthetic_drive(num_cycles=6, batch=3), latency)
+    want = np.asarray(schema.fix_truth(batch))
+    got = tr.fix_truth(tr.to_torch(batch)).numpy()
+    diff = want - got
+    diff[..., 3] = (diff[..., 3] + np.pi) % (2 * np.pi) - np.pi
+    np.testing.assert_allclose(diff, 0.0, atol=1e-5)
 
 
 def test_usable_matches_schema():

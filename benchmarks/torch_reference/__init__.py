@@ -19,8 +19,11 @@ motion features, the fix compared with the state at its measurement time (each e
 ``gnss.latency``, interpolated between the cycle's states as ``schema.state_at_fix``
 does), the innovation features FusionNet reads (tanh(r / c) and log(1 + |r| / c)) and
 the gated update, with the same handling of absent data (epochs with no message, and
-fixes whose flags deny geometry, ``schema.usable``, hold both LSTMs and get gain 0; NaN
-components of z give zero innovation). It mirrors the filter's computation and takes its
+fixes whose flags deny geometry, ``schema.usable``, hold both LSTMs and their fix is not
+used; NaN components of z give zero innovation and gain 0). Where no usable GNSS speed
+exists the chassis measures the speed (the cycle's last corrected control speed, against
+X_pred), so the gated update runs every cycle; ``FilterOutputs.measurement`` is the z
+each update used, NaN where nothing was measured. It mirrors the filter's computation and takes its
 inputs as given: host-side checks that jaxfuse's entry points run before the jitted
 filter are not repeated here.
 
@@ -36,7 +39,8 @@ Modules:
 * :mod:`.training`: :func:`make_train_step`, one training step on a batch of segments:
   the filter in training mode (dropout on), :func:`batch_loss`
   (``jaxfuse.training.batch_loss``: the relative, validity, absolute and gain terms with
-  the config's weights, validity and gain on usable epochs), backward, global-norm
+  the config's weights, validity on usable epochs against the truth at each fix's
+  measurement time, the gains on the measured components), backward, global-norm
   clipping and AdamW with the warm-up cosine schedule of
   ``jaxfuse.training.make_optimizer``.
 * :mod:`.checks`: :func:`check_equality` and :func:`check_loss_equality` run the same
@@ -95,6 +99,7 @@ from .model import (
 from .training import (
     apply_gradients,
     batch_loss,
+    fix_truth,
     learning_rate,
     make_optimizer,
     make_train_step,
@@ -113,6 +118,7 @@ __all__ = [
     "check_loss_equality",
     "cycle",
     "default_device",
+    "fix_truth",
     "format_report",
     "from_jaxfuse",
     "init_carry",

@@ -3,6 +3,8 @@ weights, the largest differences of every output, loss term and gradient."""
 
 from __future__ import annotations
 
+import math
+
 import common
 import jax
 import jax.numpy as jnp
@@ -41,9 +43,10 @@ def check_cycles(num_cycles: int = 20, r: int = 20, seed: int = 0,
                  latency: float = LATENCY) -> schema.Cycles:
     """``common.synthetic_cycles`` given absent data and what the filter must skip: epochs
     with no message (z NaN), fixes whose flags deny geometry (DOP 99.99, 3 satellites),
-    NaN headings, std and satellite counts, no DOP, unknown solution types; steps of
-    uneven length (8 to 12 ms) and, where ``latency`` > 0, fix ages of 0.5, 1 and 1.5
-    times it and some beyond the cycle (clipped to its start)."""
+    NaN headings and speeds (the chassis then measures the speed), NaN std and satellite
+    counts, no DOP, unknown solution types; steps of uneven length (8 to 12 ms) and, where
+    ``latency`` > 0, fix ages of 0.5, 1 and 1.5 times it and some beyond the cycle
+    (clipped to its start)."""
     cycles = common.synthetic_cycles(num_cycles, r, seed=seed)
     rng = np.random.default_rng(seed + 1)
     frames = cycles.frames
@@ -55,6 +58,7 @@ def check_cycles(num_cycles: int = 20, r: int = 20, seed: int = 0,
     available = n % 5 != 3
     z = np.where(available[:, None], g.z, np.nan).astype(np.float32)
     z[n % 4 == 1, 3] = np.nan
+    z[n % 6 == 4, 2] = np.nan  # no GNSS speed: the chassis measures it
     std = g.std.copy()
     std[n % 6 == 2, 2:] = np.nan
     sats = np.where(n % 7 == 5, np.nan, g.num_satellites)
@@ -69,13 +73,20 @@ def check_cycles(num_cycles: int = 20, r: int = 20, seed: int = 0,
 
 
 def _differences(name: str, jax_value, torch_value, wrapped: bool) -> dict[str, dict]:
-    """Largest absolute difference, and it over the largest jax magnitude (floor 1)."""
+    """Largest absolute difference, and it over the largest jax magnitude (floor 1).
+
+    NaN must sit in the same places on both sides (where both are NaN the difference is
+    0); a NaN on one side only makes both numbers infinite, so no tolerance accepts it."""
     a, b = np.asarray(jax_value, np.float64), np.asarray(torch_value, np.float64)
-    diff = a - b
+    nan_a, nan_b = np.isnan(a), np.isnan(b)
+    diff = np.where(nan_a | nan_b, 0.0, a - b)
     if wrapped:  # a heading of pi - eps against -pi + eps is the same heading
         diff[..., _HEADING] = (diff[..., _HEADING] + np.pi) % (2 * np.pi) - np.pi
-    max_abs = float(np.max(np.abs(diff)))
-    return {name: {"max_abs": max_abs, "rel": max_abs / max(1.0, float(np.max(np.abs(a))))}}
+    if (nan_a != nan_b).any():
+        return {name: {"max_abs": math.inf, "rel": math.inf}}
+    max_abs = float(np.max(np.abs(diff), initial=0.0))
+    scale = float(np.max(np.abs(np.where(nan_a, 0.0, a)), initial=0.0))
+    return {name: {"max_abs": max_abs, "rel": max_abs / max(1.0, scale)}}
 
 
 def check_equality(model: nets.FusionModel, params, num_cycles: int = 20, r: int = 20,
@@ -87,9 +98,10 @@ def check_equality(model: nets.FusionModel, params, num_cycles: int = 20, r: int
 
     Returns:
       ``{output: {"max_abs": ..., "rel": ...}}`` for predicted (m, m/s, rad), updated,
-      validity_logits, gain (scan) and ``streaming_*`` (step by step): the largest
-      absolute difference over all cycles, and it divided by the output's largest
-      magnitude (floor 1). Headings are compared wrapped.
+      validity_logits, gain, measurement (scan) and ``streaming_*`` (step by step): the
+      largest absolute difference over all cycles, and it divided by the output's
+      largest magnitude (floor 1). Headings are compared wrapped. The measurement's NaN
+      (nothing measured) must match exactly; a mismatch reads as infinite.
     """
     cycles = check_cycles(num_cycles, r, seed, latency)
     initial = np.array([1.0, -2.0, 10.0, 0.5], np.float32)
@@ -116,7 +128,7 @@ def check_equality(model: nets.FusionModel, params, num_cycles: int = 20, r: int
                           jax.tree.map(lambda *x: np.stack(x), *torch_stream))):
         for field in jf.FilterOutputs._fields:
             report |= _differences(prefix + field, getattr(a, field), getattr(b, field),
-                                   wrapped=field in ("predicted", "updated"))
+                                   wrapped=field in ("predicted", "updated", "measurement"))
     return report
 
 

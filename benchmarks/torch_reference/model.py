@@ -20,7 +20,7 @@ from torch import nn
 from jaxfuse import filter as jf
 from jaxfuse import nets, schema
 
-_HEADING = 3
+_SPEED, _HEADING = 2, 3  # state components
 # I_g: satellites, 4 log std, DOP (each with a presence flag), the solution type one-hot,
 # which components of z are present, and the message flag.
 GNSS_INPUT_DIM = 2 + 2 * schema.STATE_DIM + 2 + schema.NUM_SOLUTION_TYPES + schema.STATE_DIM + 1
@@ -357,7 +357,8 @@ class Prepared(NamedTuple):
       q: ``[..., R, F]`` motion features.
       measurement_input: ``[..., 38]`` the epoch's frame (normalised) and I_g.
       z: ``[..., 4]`` the fix.
-      usable: ``[...]`` bool, :func:`usable`: the epochs the filter updates with.
+      usable: ``[...]`` bool, :func:`usable`: the epochs whose fix the filter uses (and
+        on which the LSTMs step).
       latency: ``[...]`` the fix's age, s.
     """
 
@@ -381,8 +382,9 @@ def prepare(tm: TorchFusionModel, frames: schema.SensorFrames, gnss: schema.Gnss
 
 def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     """The recurrent part of ``jf.cycle``: rollout, the fix's innovation against the state
-    at its measurement time, networks, gated update; epochs that are not usable hold both
-    LSTMs and get no update.
+    at its measurement time, the chassis speed's against X_pred where no usable GNSS speed
+    exists, networks, gated update (every cycle; zero innovation where nothing was
+    measured); epochs that are not usable hold both LSTMs.
 
     Returns:
       (the next :class:`jaxfuse.filter.FilterCarry`, :class:`jaxfuse.filter.FilterOutputs`).
@@ -393,14 +395,21 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
 
     x_measured = state_at_fix(carry.state, predicted, p.dt, p.latency)
     available = p.usable[..., None]
-    observed = available & torch.isfinite(p.z)
-    z = torch.where(observed, p.z, x_measured)  # unobserved components: zero innovation
-    r = state_difference(z, x_measured)
+    from_gnss = available & torch.isfinite(p.z)
+    # Where no usable GNSS speed exists the chassis measures the speed: the cycle's last
+    # corrected control speed, compared with X_pred (not the delayed state).
+    speed = torch.arange(schema.STATE_DIM, device=from_gnss.device) == _SPEED
+    from_chassis = speed & ~from_gnss[..., _SPEED : _SPEED + 1]
+    observed = from_gnss | from_chassis
+    reference = torch.where(from_gnss, x_measured, x_pred)
+    z = torch.where(from_gnss, p.z, reference)  # unobserved components: zero innovation
+    z = torch.where(from_chassis, p.u_hat[..., -1, 0:1], z)
+    r = state_difference(z, reference)
     innovation = innovation_features(r, tm.innovation_scale)
 
     measurement_lstm, feature, logits = tm.measure(carry.measurement_lstm, p.measurement_input)
     fusion_lstm, o = tm.fuse(carry.fusion_lstm, feature, window, innovation)
-    x_upd = torch.where(available, gated_update(x_pred, o, r), x_pred)
+    x_upd = gated_update(x_pred, o, r)  # r = 0 where nothing was measured
 
     def hold(new, old):
         return tuple(torch.where(available, n, o_) for n, o_ in zip(new, old, strict=True))
@@ -411,8 +420,9 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
         measurement_lstm=hold(measurement_lstm, carry.measurement_lstm),
         fusion_lstm=hold(fusion_lstm, carry.fusion_lstm),
     )
-    gain = torch.where(available, torch.sigmoid(o), 0.0)
-    return next_carry, jf.FilterOutputs(predicted, x_upd, logits, gain)
+    gain = torch.where(observed, torch.sigmoid(o), 0.0)
+    measurement = torch.where(observed, z, torch.nan)
+    return next_carry, jf.FilterOutputs(predicted, x_upd, logits, gain, measurement)
 
 
 def init_carry(tm: TorchFusionModel, initial_state: torch.Tensor) -> jf.FilterCarry:

@@ -1,8 +1,11 @@
 """The losses and one training step in PyTorch (``jaxfuse.losses``, ``jaxfuse.training``).
 
 The loss is ``training.batch_loss``'s: the relative, validity, absolute and gain terms with
-the config's weights, the validity and gain terms counted on the usable epochs only
-(``schema.usable``: a message whose flags do not deny its geometry). The step is the
+the config's weights. The validity term counts the usable epochs only (``schema.usable``:
+a message whose flags do not deny its geometry) and labels each fix against the truth
+when it was measured (``schema.fix_truth``); the gain term supervises each gain on the
+validity of the measurement its update used (the fix's components, or the chassis speed),
+per measured component. The step is the
 filter in training mode (dropout on), the loss, backward, global-norm clipping and AdamW
 with the warm-up cosine schedule of ``training.make_optimizer``. jaxfuse's trainer also
 randomises the receiver's reports (``jaxfuse.augment``) before each step; this step does
@@ -20,7 +23,7 @@ import torch.nn.functional as F
 from jaxfuse import filter as jf
 from jaxfuse import losses, schema
 
-from .model import TorchFusionModel, init_carry, run, state_difference, usable
+from .model import TorchFusionModel, init_carry, run, state_at_fix, state_difference, usable
 
 
 def _huber(error: torch.Tensor, delta: float) -> torch.Tensor:
@@ -44,19 +47,37 @@ def validity_labels(z: torch.Tensor, truth: torch.Tensor, thresholds) -> torch.T
     return (magnitudes < z.new_tensor(tuple(thresholds))).float()
 
 
-def segment_losses(out: jf.FilterOutputs, drive: schema.Drive, config) -> losses.LossTerms:
+def fix_truth(drive: schema.Drive) -> torch.Tensor:
+    """``schema.fix_truth``: the true state when each epoch's fix was measured
+    (``gnss.latency`` before the epoch, interpolated as :func:`state_at_fix`), ``[B, N, 4]``."""
+    batch, steps, _ = drive.truth.shape
+    num_epochs = drive.gnss.available.shape[-1]
+    r = steps // num_epochs
+    truth = drive.truth.reshape(batch, num_epochs, r, schema.STATE_DIM)
+    starts = torch.cat([drive.initial_state[:, None], truth[:, :-1, -1]], dim=1)
+    dt = drive.frames.dt.reshape(batch, num_epochs, r)
+    return state_at_fix(starts, truth, dt, drive.gnss.latency)
+
+
+def segment_losses(out: jf.FilterOutputs, drive: schema.Drive, config,
+                   start_state: torch.Tensor | None = None) -> losses.LossTerms:
     """``losses.total_loss`` of each segment of a batch: every term ``[B]``.
 
     Args:
       out: the filter's outputs, predicted ``[B, N, R, 4]``, updated ``[B, N, 4]``,
-        validity_logits ``[B, N, 3]``, gain ``[B, N, 4]``.
+        validity_logits ``[B, N, 3]``, gain ``[B, N, 4]``, measurement ``[B, N, 4]`` (the
+        z of each update, NaN where nothing was measured: the gains are supervised on
+        its validity, per measured component).
       drive: the batch (torch tensors, truth ``[B, T, 4]``).
       config: ``config.loss``.
+      start_state: ``[B, 4]`` the states the filters started from (default: the truth,
+        ``drive.initial_state``).
     """
     batch, num_cycles, r, _ = out.predicted.shape
+    first = drive.initial_state if start_state is None else start_state
     predicted = out.predicted.reshape(batch, num_cycles * r, schema.STATE_DIM)
     # Each cycle's first prediction steps from the previous update (or the start state).
-    cycle_start = torch.cat([drive.initial_state[:, None], out.updated[:, :-1]], dim=1)
+    cycle_start = torch.cat([first[:, None], out.updated[:, :-1]], dim=1)
     start = torch.cat([cycle_start[:, :, None], out.predicted[:, :, :-1]], dim=2)
     start = start.reshape(batch, num_cycles * r, schema.STATE_DIM)
     truth_before = torch.cat([drive.initial_state[:, None], drive.truth[:, :-1]], dim=1)
@@ -66,7 +87,9 @@ def segment_losses(out: jf.FilterOutputs, drive: schema.Drive, config) -> losses
     relative = _weighted_huber(error, config.alpha, config.huber_delta).sum(-1)
 
     truth_at_epochs = drive.truth[:, r - 1 :: r]
-    labels = validity_labels(drive.gnss.z, truth_at_epochs, config.validity_thresholds)
+    # Each fix against the truth when it was measured, the updates against it at the epoch.
+    truth_at_fixes = fix_truth(drive)
+    labels = validity_labels(drive.gnss.z, truth_at_fixes, config.validity_thresholds)
     # Fixes whose flags deny their geometry are skipped by the filter like missing epochs.
     counted = usable(drive.gnss)
     logits = out.validity_logits
@@ -76,10 +99,14 @@ def segment_losses(out: jf.FilterOutputs, drive: schema.Drive, config) -> losses
         state_difference(out.updated, truth_at_epochs), config.beta, config.huber_delta
     ).sum(-1)
 
-    target = torch.stack([labels[..., 0], labels[..., 0], labels[..., 1], labels[..., 2]], -1)
+    # The labels are comparisons: no gradient flows through the measurement.
+    measurement = out.measurement.detach()
+    measured_labels = validity_labels(measurement, truth_at_fixes, config.validity_thresholds)
+    target = torch.stack([measured_labels[..., 0], measured_labels[..., 0],
+                          measured_labels[..., 1], measured_labels[..., 2]], -1)
     w = torch.clamp(out.gain, 1e-6, 1.0 - 1e-6)
-    gain_ce = -(target * torch.log(w) + (1.0 - target) * torch.log1p(-w)).sum(-1)
-    gain = torch.where(counted, gain_ce, 0.0).sum(-1)
+    gain_ce = -(target * torch.log(w) + (1.0 - target) * torch.log1p(-w))
+    gain = torch.where(torch.isfinite(measurement), gain_ce, 0.0).sum((-2, -1))
     total = (
         config.relative_weight * relative
         + config.validity_weight * validity
@@ -98,17 +125,21 @@ def drive_cycles(drive: schema.Drive) -> schema.Cycles:
     return schema.Cycles(frames, drive.gnss)
 
 
-def batch_loss(tm: TorchFusionModel, batch: schema.Drive, config) -> losses.LossTerms:
+def batch_loss(tm: TorchFusionModel, batch: schema.Drive, config,
+               starts: torch.Tensor | None = None) -> losses.LossTerms:
     """Mean loss terms over a batch of segments (``training.batch_loss``), in ``tm``'s mode.
 
     Args:
       tm: the model.
       batch: segments of torch tensors with a leading ``[B]`` axis (see ``to_torch``).
       config: ``config.loss``.
+      starts: ``[B, 4]`` the filters' initial states (default: the truth,
+        ``batch.initial_state``).
     """
-    carry = init_carry(tm, batch.initial_state)
+    starts = batch.initial_state if starts is None else starts
+    carry = init_carry(tm, starts)
     _, out = run(tm, carry, drive_cycles(batch))
-    return losses.LossTerms(*(t.mean() for t in segment_losses(out, batch, config)))
+    return losses.LossTerms(*(t.mean() for t in segment_losses(out, batch, config, starts)))
 
 
 def learning_rate(train_config: ml_collections.ConfigDict, total_steps: int, step: int) -> float:
