@@ -39,14 +39,19 @@ def get_loss_config() -> ml_collections.ConfigDict:
     loss = ml_collections.ConfigDict()
     loss.alpha = (1e3, 1e3, 1e3, 1e5)
     loss.beta = (1.0, 1.0, 1.0, 10.0)
-    loss.huber_delta = 1.0
+    # Not the paper's 1: its errors are decimetres, ours (a receiver mixture) metres, and
+    # at 1 m the absolute loss is L1 over most of them while every table is an RMSE.
+    loss.huber_delta = 3.0
     loss.validity_thresholds = (1.0, 0.5, 0.1)  # m, m/s, rad
     loss.relative_weight = 1.0
     loss.validity_weight = 1.0
     loss.absolute_weight = 1.0
     # Not in the paper: cross entropy of the gain against the validity labels (see
     # jaxfuse.losses.gain_validity_loss); without it the gains collapse to a constant.
-    loss.gain_weight = 1.0
+    # 0.3: at 1 it pulls the gains of metre-level receivers (whose fixes are rarely
+    # "valid" by the 1 m threshold, yet worth a small gain) below what the absolute loss
+    # wants.
+    loss.gain_weight = 0.3
     return loss
 
 
