@@ -81,6 +81,12 @@ def get_augment_config() -> ml_collections.ConfigDict:
     # 1 in 5 segments looks like a logger that reports none (comma2k19's u-blox).
     a.mask_prob = 0.25
     a.all_absent_prob = 0.15
+    # Receivers' conventions: std from an optimistic 1 sigma to a 95 % figure (x2.45 for a
+    # 2-D 95 % radius); HDOP to PDOP/GDOP (about 1.5-2.5x HDOP); GPS-only to four
+    # constellations (about half to twice the 18 of an open road, notes).
+    a.std_scale = (0.5, 2.5)
+    a.dop_scale = (1.0, 2.5)
+    a.satellites_scale = (0.5, 2.0)
     # About one wild fix per 20 s segment (100 epochs); half claim RTK fixed with 2 cm.
     a.outlier_prob = 0.01
     a.outlier_range_m = (20.0, 5000.0)

@@ -10,6 +10,11 @@ simulated or logged data set shows too rarely; training makes both common:
   satellites, DOP, solution type) independently with ``mask_prob``, and all of them at
   once with ``all_absent_prob``, so every pattern of absent fields is in distribution
   (input-sensor dropout, as in arXiv 2407.15512).
+* **Conventions.** Receivers that do report a field report it their own way: std as 1
+  sigma, CEP or a 95 % figure, and more or less optimistic; HDOP, PDOP or GDOP;
+  satellites of one constellation or of four. Each segment scales its std, DOP and
+  satellite count by log-uniform factors in ``std_scale``, ``dop_scale`` and
+  ``satellites_scale``, so no single convention is the one the model knows.
 * **Wild fixes with good flags.** Real receivers now and then emit a fix hundreds of
   metres or kilometres off that is flagged RTK fixed with a 2 cm std. Epochs are moved
   by a log-uniform distance in ``outlier_range_m`` with probability ``outlier_prob``, and
@@ -71,6 +76,34 @@ def mask_quality(gnss: schema.GnssEpochs, key: chex.PRNGKey, mask_prob: float,
     )
 
 
+def rescale_conventions(gnss: schema.GnssEpochs, key: chex.PRNGKey,
+                        std_scale: tuple[float, float], dop_scale: tuple[float, float],
+                        satellites_scale: tuple[float, float]) -> schema.GnssEpochs:
+    """Scale each segment's reported std, DOP and satellite count by one log-uniform
+    factor each (ranges (low, high)); absent fields stay absent, and a DOP of 99.99 (no
+    geometry) stays at least 99, and a satellite count on either side of the 4 a fix
+    needs stays on its side.
+
+    Args:
+      gnss: epochs ``[B, N, ...]``.
+      key: PRNG key.
+      std_scale, dop_scale, satellites_scale: factor ranges.
+    """
+    batch = gnss.available.shape[0]
+    ranges = jnp.log(jnp.asarray([std_scale, dop_scale, satellites_scale], jnp.float32))
+    u = jax.random.uniform(key, (batch, 3))
+    factor = jnp.exp(ranges[:, 0] + (ranges[:, 1] - ranges[:, 0]) * u)
+    no_geometry = gnss.dop >= schema.NO_GEOMETRY_DOP
+    too_few = gnss.num_satellites < schema.MIN_FIX_SATELLITES
+    scaled = jnp.maximum(jnp.round(gnss.num_satellites * factor[:, 2, None]),
+                         schema.MIN_FIX_SATELLITES)
+    return gnss._replace(
+        std=gnss.std * factor[:, 0, None, None],
+        dop=jnp.where(no_geometry, gnss.dop, gnss.dop * factor[:, 1, None]),
+        num_satellites=jnp.where(too_few, gnss.num_satellites, scaled),
+    )
+
+
 def inject_outliers(gnss: schema.GnssEpochs, key: chex.PRNGKey, prob: float,
                     range_m: tuple[float, float], good_flags: float) -> schema.GnssEpochs:
     """Move random available fixes by a log-uniform distance in a random direction.
@@ -126,8 +159,10 @@ def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
     Returns:
       (the batch with its receiver reports randomised, the filter starts ``[B, 4]``).
     """
-    mask_key, outlier_key, start_key = jax.random.split(key, 3)
-    gnss = mask_quality(batch.gnss, mask_key, config.mask_prob, config.all_absent_prob)
+    mask_key, convention_key, outlier_key, start_key = jax.random.split(key, 4)
+    gnss = rescale_conventions(batch.gnss, convention_key, tuple(config.std_scale),
+                               tuple(config.dop_scale), tuple(config.satellites_scale))
+    gnss = mask_quality(gnss, mask_key, config.mask_prob, config.all_absent_prob)
     gnss = inject_outliers(gnss, outlier_key, config.outlier_prob,
                            tuple(config.outlier_range_m), config.outlier_good_flags)
     starts = perturbed_starts(batch.initial_state, start_key, tuple(config.initial_error_std))

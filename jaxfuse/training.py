@@ -25,6 +25,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import time
@@ -299,6 +300,10 @@ def _restore_verified(manager, item_args, template, key: str, extract, set_aside
     Returns:
       (step, restored state), or None if no checkpoint is good.
 
+    Only proven damage moves a checkpoint: contents that differ from their digest, or
+    files that cannot be read back (:data:`UNREADABLE`). Any other exception (an Orbax
+    upgrade, a device mismatch, running out of memory) propagates and changes nothing.
+
     Raises:
       ValueError: the newest readable checkpoint belongs to a different model.
     """
@@ -306,7 +311,7 @@ def _restore_verified(manager, item_args, template, key: str, extract, set_aside
     for step in sorted(manager.all_steps(), reverse=True):
         try:
             meta = manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
-        except Exception as error:  # any failure to read means the same: unusable
+        except UNREADABLE as error:
             if not set_aside:
                 raise
             _set_aside(manager, step, error)
@@ -321,13 +326,20 @@ def _restore_verified(manager, item_args, template, key: str, extract, set_aside
             state = manager.restore(step, args=ocp.args.Composite(state=item_args)).state
             digest = meta.get(f"{key}_sha256")
             if digest is not None and integrity.tree_digest(extract(state)) != digest:
-                raise ValueError("its contents differ from the digest saved with it")
+                raise integrity.DamagedFileError(
+                    Path(manager.directory) / str(step),
+                    "its contents differ from the digest saved with it")
             return step, state
-        except Exception as error:
+        except UNREADABLE as error:
             if not set_aside:
                 raise
             _set_aside(manager, step, error)
     return None
+
+
+# What a checkpoint whose files cannot be read back raises (missing, truncated or garbled
+# files: tensorstore and msgpack report those as ValueError), and a digest mismatch.
+UNREADABLE = (OSError, EOFError, KeyError, ValueError)
 
 
 def _set_aside(manager, step: int, error: Exception) -> None:
@@ -477,16 +489,17 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     if found is not None:
         state = found[1]
         print(f"Resumed from {workdir / 'checkpoints'} at step {int(state.step)}.")
-    # Steps past the resumed one (after a damaged checkpoint) are trained again, identically.
-    for step in best.all_steps():
-        if step > int(state.step):
-            best.delete(step)
+    # Steps past the resumed one (after a damaged checkpoint) are trained again,
+    # identically, so best/ keeps what it holds and is not saved again at those steps.
+    best_steps = set(best.all_steps())
     state = replicate(state, mesh)
 
     train_step = make_train_step(model, optimizer, config.loss, config.seed, config.augment)
     eval_loss = make_eval_loss(model, config.loss)
     validation = shard_batch(data.validation, mesh)
     writer = MetricsWriter(workdir)
+    data_digest = hashlib.sha256(json.dumps(config.data.to_dict(), sort_keys=True,
+                                            default=repr).encode()).hexdigest()
     end = total_steps if stop_after is None else min(stop_after, total_steps)
     first = int(state.step)
     bar = tqdm(total=total_steps, initial=first, desc="train", unit="step", dynamic_ncols=True)
@@ -514,10 +527,12 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
                             abs=f"{scalars['absolute']:.3g}", gain=f"{scalars['gain']:.3g}")
         if done % tc.checkpoint_every == 0 or done == total_steps:
             meta = {"step": done, "stage": plan.stage, "epoch": plan.epoch,
-                    "model_config": _plain(config.model.to_dict())}
+                    "model_config": _plain(config.model.to_dict()),
+                    "data_sha256": data_digest}
             _save(latest, done, state, meta)
             val = float(eval_loss(state.params, validation).total)
-            _save(best, done, state, meta, metrics={"validation_loss": val})
+            if done not in best_steps:
+                _save(best, done, state, meta, metrics={"validation_loss": val})
             writer.write(done, {"validation_loss": val})
         bar.update(1)
     bar.close()

@@ -67,3 +67,21 @@ def test_validity_labels_compare_a_late_fix_with_the_truth_when_it_was_measured(
     assert np.all(np.asarray(labels) == 1.0)
     behind = np.hypot(*(at_fix - schema.epoch_truth(late))[:, :2].T)
     np.testing.assert_allclose(behind, np.abs(schema.epoch_truth(late)[:, 2]) * 0.1, rtol=0.05)
+
+
+def test_conventions_scale_each_segment_by_one_factor_and_keep_no_geometry():
+    batch = _batch(128)
+    gnss = batch.gnss._replace(dop=batch.gnss.dop.at[:, 3].set(99.99),
+                               num_satellites=batch.gnss.num_satellites.at[:, 5].set(3.0))
+    out = augment.rescale_conventions(gnss, jax.random.key(4), (0.5, 2.5), (1.0, 2.5),
+                                      (0.5, 2.0))
+    std_factor = np.asarray(out.std) / np.asarray(gnss.std)
+    assert np.allclose(std_factor, std_factor[:, :1, :1])  # one factor per segment
+    assert 0.5 <= std_factor.min() and std_factor.max() <= 2.5 and std_factor.std() > 0.2
+    dop = np.asarray(out.dop)
+    assert np.all(dop[:, 3] == np.float32(99.99))
+    assert np.all((dop[:, 0] >= 1.2 - 1e-5) & (dop[:, 0] <= 1.2 * 2.5 + 1e-5))
+    sats = np.asarray(out.num_satellites)
+    assert np.all(sats == np.round(sats)) and np.all(sats[:, 5] == 3.0)
+    assert np.all(np.delete(sats, 5, axis=1) >= 4)
+    np.testing.assert_array_equal(schema.has_geometry(out), schema.has_geometry(gnss))

@@ -225,6 +225,38 @@ def test_checkpoint_of_another_model_is_refused_not_set_aside(uninterrupted, dat
     config.model.fusion_lstm = 12  # a different network
     with pytest.raises(ValueError, match=r"saved by a different model or optimiser"):
         training.train(config, tmp_path, data=data)
-    with pytest.raises(ValueError, match=r"saved by a different model or optimiser"):
+    # Restore builds the model from the checkpoint's own config and names what differs.
+    with pytest.raises(ValueError, match=r"config\.model\.fusion_lstm \(checkpoint 16, given 12\)"):
         training.restore_params(tmp_path / "checkpoints", config)
+    model, _ = training.restore_params(tmp_path / "checkpoints")
+    assert model.fusion_lstm == 16
+    assert not (tmp_path / "checkpoints-damaged").exists()
+
+
+def test_a_restore_error_that_is_not_damage_moves_nothing(uninterrupted, data, tmp_path,
+                                                          monkeypatch):
+    """An Orbax upgrade, a device mismatch or running out of memory is not damage: it
+    propagates, and every checkpoint and best/ stays where it was."""
+    import shutil
+
+    import orbax.checkpoint as ocp
+
+    workdir, _ = uninterrupted
+    for folder in ("checkpoints", "best"):
+        shutil.copytree(workdir / folder, tmp_path / folder)
+    def steps():
+        return {f: sorted(p.name for p in (tmp_path / f).iterdir())
+                for f in ("checkpoints", "best")}
+
+    before = steps()
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("simulated device mismatch")
+
+    monkeypatch.setattr(ocp.CheckpointManager, "restore", fail)
+    with pytest.raises(RuntimeError, match="device mismatch"):
+        training.train(tiny.get_config(), tmp_path, data=data)
+    with pytest.raises(RuntimeError, match="device mismatch"):
+        training.restore_params(tmp_path / "best", set_aside=False)
+    assert steps() == before and before["best"]
     assert not (tmp_path / "checkpoints-damaged").exists()
