@@ -66,12 +66,17 @@ class FilterCarry(NamedTuple):
       motion_window: ``[m, F]`` the last m motion features, oldest first.
       measurement_lstm: MeasurementNet's LSTM (c, h), each ``[Dm]``.
       fusion_lstm: FusionNet's LSTM (c, h), each ``[Df]``.
+      lost_s: ``[2]`` seconds for which the fixes have consistently disagreed with the
+        position (index 0) and the heading (1) while the gains refused them.
+      lost_offset: ``[3]`` the last refused innovation of x, y and psi.
     """
 
     state: chex.Array
     motion_window: chex.Array
     measurement_lstm: LstmCarry
     fusion_lstm: LstmCarry
+    lost_s: chex.Array
+    lost_offset: chex.Array
 
 
 class FilterOutputs(NamedTuple):
@@ -124,7 +129,35 @@ def init_carry(model: FusionModel, initial_state: chex.Array) -> FilterCarry:
         motion_window=jnp.zeros((*batch, model.motion_window, model.motion_feature_dim)),
         measurement_lstm=model.initial_lstm_carry(model.measurement_lstm, batch),
         fusion_lstm=model.initial_lstm_carry(model.fusion_lstm, batch),
+        lost_s=jnp.zeros((*batch, 2)),
+        lost_offset=jnp.zeros((*batch, 3)),
     )
+
+
+# Recovery when lost (not in the paper). After a long outage the dead-reckoned state can
+# be far from the road; every fix then looks like a wild one, and a filter that has
+# learned to refuse wild fixes refuses them all and never comes back. Fixes that have
+# disagreed with the state by the same offset for RECOVERY_S while the gains refused
+# them (a receiver does not repeat the same wild error epoch after epoch while the car
+# moves; a lost filter sees exactly that) reset the state to them, as an EKF's gate
+# timeout does. Per group: (innovation size that counts, agreement between successive
+# epochs), for the position (m) and the heading (rad).
+RECOVERY_S = 5.0
+RECOVERY_POSITION = (20.0, 5.0)
+RECOVERY_HEADING = (0.3, 0.1)
+_REFUSED_GAIN = 0.5  # a gain below this applies less than half of the innovation
+
+
+def _lost(lost_s, offset, previous, gain, measured, cycle_s, limits):
+    """One group's recovery clock: (reset now, seconds lost, offset to remember)."""
+    size, agreement = limits
+    refused = measured & (jnp.linalg.norm(offset) > size) & (jnp.max(gain) < _REFUSED_GAIN)
+    agrees = (jnp.linalg.norm(offset - previous) < agreement) | (lost_s == 0.0)
+    counted = jnp.where(agrees, lost_s + cycle_s, cycle_s)
+    # An accepted fix resets the clock; an epoch without a usable fix leaves it alone.
+    lost_s = jnp.where(refused, counted, jnp.where(measured, 0.0, lost_s))
+    reset = lost_s >= RECOVERY_S
+    return reset, jnp.where(reset, 0.0, lost_s), jnp.where(refused, offset, previous)
 
 
 class InputFeatures(NamedTuple):
@@ -242,6 +275,16 @@ def _update(
         rngs=None if deterministic else {"dropout": dropout_rng},
     )
     x_upd = physics.gated_update(x_pred, o, r)  # r = 0 where nothing was measured
+    cycle_s = jnp.sum(frames.dt)
+    w = jax.nn.sigmoid(o)
+    reset_xy, lost_xy, offset_xy = _lost(
+        carry.lost_s[0], r[:2], carry.lost_offset[:2], w[:2], from_gnss[0] & from_gnss[1],
+        cycle_s, RECOVERY_POSITION)
+    reset_psi, lost_psi, offset_psi = _lost(
+        carry.lost_s[1], r[3:], carry.lost_offset[2:], w[3:], from_gnss[3], cycle_s,
+        RECOVERY_HEADING)
+    reset = jnp.stack([reset_xy, reset_xy, False, reset_psi])
+    x_upd = jnp.where(reset, physics.gated_update(x_pred, jnp.full(4, jnp.inf), r), x_upd)
 
     def hold(new, old):
         return jax.tree.map(lambda n, o_: jnp.where(available, n, o_), new, old)
@@ -251,8 +294,11 @@ def _update(
         motion_window=features.windows,
         measurement_lstm=hold(meas_lstm, carry.measurement_lstm),
         fusion_lstm=hold(fusion_lstm, carry.fusion_lstm),
+        lost_s=jnp.stack([lost_xy, lost_psi]),
+        lost_offset=jnp.concatenate([jnp.where(reset_xy, 0.0, offset_xy),
+                                     jnp.where(reset_psi, 0.0, offset_psi)]),
     )
-    gain = jnp.where(observed, jax.nn.sigmoid(o), 0.0)
+    gain = jnp.where(observed, jnp.where(reset, 1.0, w), 0.0)
     measurement = jnp.where(observed, z, jnp.nan)
     return next_carry, FilterOutputs(predicted, x_upd, logits, gain, measurement)
 

@@ -502,6 +502,8 @@ def load_or_generate(cfg: ml_collections.ConfigDict, split: str, cache_dir: str)
     manifest_path = os.path.join(cache_dir, f"{split}.json")
     digest = config_hash(cfg)
     try:
+        if not os.path.exists(manifest_path):
+            raise FileNotFoundError(manifest_path)
         with open(manifest_path) as f:
             manifest = json.load(f)
         if manifest.get("config_hash") == digest:
@@ -511,6 +513,8 @@ def load_or_generate(cfg: ml_collections.ConfigDict, split: str, cache_dir: str)
                         and integrity.tree_digest(leaves) == manifest.get("arrays_sha256")):
                     return _from_leaves(leaves)
             print(f"{npz_path}: damaged or stale cache; generating it again")
+    except FileNotFoundError:
+        print(f"{npz_path}: not cached yet; generating it")
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
         print(f"{npz_path}: unreadable cache; generating it again")
     drive = generate_split(cfg, split)
