@@ -277,3 +277,35 @@ def test_fixes_without_geometry_are_skipped(model, params, drive):
     _, silent = _run(model, params, flagged._replace(gnss=flagged.gnss._replace(
         available=np.asarray(gnss.available) & ~np.isin(np.arange(10), [2, 3, 5]))))
     np.testing.assert_allclose(out.updated, silent.updated, atol=1e-5)
+
+
+def _offset_start(drive, metres):
+    start = np.asarray(drive.initial_state).copy()
+    start[0] += metres
+    return start
+
+
+def test_a_lost_filter_recovers_to_consistent_fixes(model, params):
+    """Started 150 m off (as after a long tunnel), the fixes all disagree by the same
+    offset; once they have for RECOVERY_S the position is reset to them."""
+    long_drive = synthetic_drive(num_cycles=60, seed=11)
+    gnss = long_drive.gnss._replace(available=np.ones(60, bool),
+                                    z=np.asarray(schema.epoch_truth(long_drive), np.float32))
+    lost = long_drive._replace(gnss=gnss)
+    carry = jf.init_carry(model, jnp.asarray(_offset_start(lost, 150.0)))
+    _, out = jax.jit(jf.run, static_argnums=0)(model, params, carry, schema.drive_cycles(lost))
+    error = np.hypot(*(np.asarray(out.updated)[:, :2] - schema.epoch_truth(lost)[:, :2]).T)
+    reset = int(np.argmax(error < 1.0))
+    assert error[0] > 50.0 and 0 < reset <= jf.RECOVERY_S * 5 + 1 and error[-1] < 1.0
+
+
+def test_isolated_wild_fixes_never_reset_the_filter(model, params):
+    drive = synthetic_drive(num_cycles=60, seed=12)
+    z = np.asarray(schema.epoch_truth(drive), np.float32).copy()
+    z[10::7, 0] += 800.0  # a wild fix every 1.4 s, each alone
+    wild = drive._replace(gnss=drive.gnss._replace(z=z, available=np.ones(60, bool)))
+    run = jax.jit(jf.run, static_argnums=0)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    final, out = run(model, params, carry, schema.drive_cycles(wild))
+    assert float(final.lost_s[0]) < jf.RECOVERY_S
+    assert np.all(np.asarray(out.gain)[:, 0] < 1.0)  # no reset took a wild fix

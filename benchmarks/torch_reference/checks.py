@@ -12,14 +12,29 @@ import numpy as np
 import torch
 
 from jaxfuse import filter as jf
-from jaxfuse import losses, nets, schema
+from jaxfuse import losses, nets, physics, schema
 from jaxfuse import training as jax_training
 
-from .model import _HEADING, init_carry, make_run, make_step, to_numpy, to_torch
+from .model import (
+    _HEADING,
+    carry_from_jaxfuse,
+    carry_to_jaxfuse,
+    init_carry,
+    make_run,
+    make_step,
+    to_numpy,
+    to_torch,
+)
 from .training import batch_loss
 from .weights import from_jaxfuse, jaxfuse_tree
 
 LATENCY = 0.085  # s: a fix latency between prediction steps (interpolated)
+START = (1.0, -2.0, 10.0, 0.5)  # the checks' initial state (and the recovery's truth)
+# The recovery check's filter starts this far off the fixes (x m, y m, v m/s, psi rad),
+# as after a long outage: beyond both recovery sizes (jf.RECOVERY_POSITION, _HEADING).
+LOST_BY = (150.0, 0.0, 0.0, 0.6)
+RECOVERY_CYCLES = 70  # 14 s at R = 20, about 8 s of usable fixes: both groups reset
+WILD_CYCLE = 6  # a lone wild fix (+60 m in x) among the consistent ones restarts the clock
 
 
 def perturbed_params(model: nets.FusionModel, seed: int = 0, scale: float = 0.05):
@@ -72,6 +87,41 @@ def check_cycles(num_cycles: int = 20, r: int = 20, seed: int = 0,
     return schema.Cycles(frames, schema.GnssEpochs(z, std, sats, dop, solution, available, age))
 
 
+def recovery_cycles(num_cycles: int = RECOVERY_CYCLES, r: int = 20, seed: int = 0,
+                    latency: float = LATENCY) -> schema.Cycles:
+    """:func:`check_cycles` (the same absent data, flags and fix ages) whose fixes agree
+    with one another: the state the cycle's controls (u from the frames, no MotionNet
+    correction) give from :data:`START`, at each fix's measurement time, plus small noise
+    (0.3 m, 0.1 m/s, 0.005 rad), and one wild fix (+60 m in x) at :data:`WILD_CYCLE`. A
+    filter started :data:`LOST_BY` off refuses them (the untrained gains are below 1/2)
+    until its recovery clocks reach ``jf.RECOVERY_S``, on usable epochs only (missing
+    epochs, fixes without geometry and NaN headings hold them; the wild fix restarts the
+    position's); then the position and the heading are reset to the fixes."""
+    cycles = check_cycles(num_cycles, r, seed, latency)
+    frames = cycles.frames
+    u = np.asarray(schema.control_from_frames(frames))
+    truth = np.asarray(physics.rollout(jnp.asarray(START, jnp.float32), u.reshape(-1, 3),
+                                       frames.dt.reshape(-1)))
+    truth = truth.reshape(num_cycles, r, schema.STATE_DIM)
+    starts = np.concatenate([np.asarray(START, np.float32)[None], truth[:-1, -1]])
+    fix = np.asarray(schema.state_at_fix(starts, truth, frames.dt, cycles.gnss.latency))
+    rng = np.random.default_rng(seed + 2)
+    noise = rng.normal(0.0, 1.0, fix.shape) * np.array([0.3, 0.3, 0.1, 0.005])
+    z = np.where(np.isnan(cycles.gnss.z), np.nan, fix + noise)
+    z[:, _HEADING] = (z[:, _HEADING] + np.pi) % (2 * np.pi) - np.pi
+    z[WILD_CYCLE, 0] += 60.0
+    return cycles._replace(gnss=cycles.gnss._replace(z=z.astype(np.float32)))
+
+
+def resets(outputs: jf.FilterOutputs) -> dict[str, np.ndarray]:
+    """The cycles at which the recovery reset the position (x and y gains exactly 1) and
+    the heading (its gain exactly 1); sigmoid(o) of a finite logit this model gives
+    stays below 1 in float32, so a gain of 1 is a reset."""
+    gain = np.asarray(outputs.gain)
+    return {"position": np.flatnonzero((gain[:, 0] == 1.0) & (gain[:, 1] == 1.0)),
+            "heading": np.flatnonzero(gain[:, _HEADING] == 1.0)}
+
+
 def _differences(name: str, jax_value, torch_value, wrapped: bool) -> dict[str, dict]:
     """Largest absolute difference, and it over the largest jax magnitude (floor 1).
 
@@ -89,46 +139,98 @@ def _differences(name: str, jax_value, torch_value, wrapped: bool) -> dict[str, 
     return {name: {"max_abs": max_abs, "rel": max_abs / max(1.0, scale)}}
 
 
-def check_equality(model: nets.FusionModel, params, num_cycles: int = 20, r: int = 20,
-                   seed: int = 0, latency: float = LATENCY) -> dict[str, dict[str, float]]:
-    """Run :func:`check_cycles` through jaxfuse and the torch reference with copied weights.
+def _carry_leaves(carry: jf.FilterCarry) -> dict[str, np.ndarray]:
+    """A carry's fields as numpy (each LSTM's (c, h) stacked), named ``carry_<field>``."""
+    return {f"carry_{name}": np.stack([np.asarray(a) for a in value])
+            if isinstance(value, tuple) else np.asarray(value)
+            for name, value in zip(jf.FilterCarry._fields, carry, strict=True)}
+
+
+def compare(model: nets.FusionModel, params, cycles: schema.Cycles, initial,
+            handoff: int | None = None, tm=None):
+    """``cycles`` (one vehicle, numpy) through jaxfuse and the reference from ``initial``.
 
     jaxfuse's ``make_run`` (one scan) is compared with the reference's ``make_run``, and
-    jaxfuse's ``make_step`` with its ``make_step``, cycle by cycle (on the CPU).
+    jaxfuse's ``make_step`` with its ``make_step``, cycle by cycle; before cycle
+    ``handoff`` (if given) the two streaming filters swap carries, each converted to the
+    other's (:func:`carry_from_jaxfuse`, :func:`carry_to_jaxfuse`), so the outputs after
+    it hold only where every field of the carry crosses over intact.
 
     Returns:
-      ``{output: {"max_abs": ..., "rel": ...}}`` for predicted (m, m/s, rad), updated,
-      validity_logits, gain, measurement (scan) and ``streaming_*`` (step by step): the
-      largest absolute difference over all cycles, and it divided by the output's
-      largest magnitude (floor 1). Headings are compared wrapped. The measurement's NaN
-      (nothing measured) must match exactly; a mismatch reads as infinite.
+      (report, outputs): the report as :func:`check_equality`'s, plus the final carries'
+      fields (``carry_*``, ``streaming_carry_*``); outputs ``{"jax", "torch",
+      "streaming_jax", "streaming_torch"}``, each :class:`jaxfuse.filter.FilterOutputs`
+      of numpy arrays ``[N, ...]``.
     """
-    cycles = check_cycles(num_cycles, r, seed, latency)
-    initial = np.array([1.0, -2.0, 10.0, 0.5], np.float32)
-    tm = from_jaxfuse(model, params)
+    initial = np.asarray(initial, np.float32)
+    tm = from_jaxfuse(model, params) if tm is None else tm
+    num_cycles = cycles.frames.dt.shape[0]
 
-    _, jax_out = jf.make_run(model)(params, jf.init_carry(model, jnp.asarray(initial)),
-                                    jax.tree.map(jnp.asarray, cycles))
-    _, torch_out = make_run(tm)(init_carry(tm, torch.as_tensor(initial)), to_torch(cycles))
+    jax_carry, jax_out = jf.make_run(model)(params, jf.init_carry(model, jnp.asarray(initial)),
+                                            jax.tree.map(jnp.asarray, cycles))
+    torch_carry, torch_out = make_run(tm)(init_carry(tm, torch.as_tensor(initial)),
+                                          to_torch(cycles))
+    finals = [("", jax_carry, to_numpy(torch_carry))]
 
     jax_step, torch_step = jf.make_step(model), make_step(tm)
     jax_carry = jf.init_carry(model, jnp.asarray(initial))
     torch_carry = init_carry(tm, torch.as_tensor(initial))
     jax_stream, torch_stream = [], []
     for n in range(num_cycles):
+        if n == handoff:
+            jax_carry, torch_carry = carry_to_jaxfuse(torch_carry), carry_from_jaxfuse(jax_carry)
         inputs = jax.tree.map(lambda a, n=n: a[n], jf.CycleInputs(cycles.frames, cycles.gnss))
         jax_carry, out = jax_step(params, jax_carry, jax.tree.map(jnp.asarray, inputs))
         jax_stream.append(out)
         torch_carry, out = torch_step(torch_carry, to_torch(inputs))
         torch_stream.append(to_numpy(out))
+    finals.append(("streaming_", jax_carry, to_numpy(torch_carry)))
 
+    def stack(outs):
+        return jax.tree.map(lambda *x: np.stack(x), *outs)
+
+    outputs = {"jax": jax.tree.map(np.asarray, jax_out), "torch": to_numpy(torch_out),
+               "streaming_jax": stack(jax_stream), "streaming_torch": stack(torch_stream)}
     report = {}
-    for prefix, a, b in (("", jax_out, to_numpy(torch_out)),
-                         ("streaming_", jax.tree.map(lambda *x: np.stack(x), *jax_stream),
-                          jax.tree.map(lambda *x: np.stack(x), *torch_stream))):
+    for prefix in ("", "streaming_"):
+        a, b = outputs[prefix + "jax"], outputs[prefix + "torch"]
         for field in jf.FilterOutputs._fields:
             report |= _differences(prefix + field, getattr(a, field), getattr(b, field),
                                    wrapped=field in ("predicted", "updated", "measurement"))
+    for prefix, a, b in finals:
+        b = _carry_leaves(b)
+        for name, value in _carry_leaves(a).items():
+            report |= _differences(prefix + name, value, b[name], wrapped=name == "carry_state")
+    return report, outputs
+
+
+def check_equality(model: nets.FusionModel, params, num_cycles: int = 20, r: int = 20,
+                   seed: int = 0, latency: float = LATENCY,
+                   recovery: int = RECOVERY_CYCLES) -> dict[str, dict[str, float]]:
+    """Run :func:`check_cycles` and :func:`recovery_cycles` through jaxfuse and the torch
+    reference with copied weights (:func:`compare`, on the CPU).
+
+    The first starts at :data:`START`; the second (``recovery`` cycles, none if 0) starts
+    :data:`LOST_BY` off its consistent fixes, so the recovery rule resets the position
+    and the heading, and its streaming filters swap carries a third of the way in (their
+    recovery clocks then half counted).
+
+    Returns:
+      ``{output: {"max_abs": ..., "rel": ...}}`` for predicted (m, m/s, rad), updated,
+      validity_logits, gain, measurement (scan), ``streaming_*`` (step by step) and the
+      final carries' fields (``carry_*``, ``streaming_carry_*``); the recovery segment's
+      with the prefix ``recovery_``: the largest absolute difference over all cycles, and
+      it divided by the output's largest magnitude (floor 1). Headings are compared
+      wrapped. The measurement's NaN (nothing measured) must match exactly; a mismatch
+      reads as infinite.
+    """
+    tm = from_jaxfuse(model, params)
+    report, _ = compare(model, params, check_cycles(num_cycles, r, seed, latency), START,
+                        tm=tm)
+    if recovery:
+        lost, _ = compare(model, params, recovery_cycles(recovery, r, seed, latency),
+                          np.add(START, LOST_BY), handoff=recovery // 3, tm=tm)
+        report |= {f"recovery_{name}": d for name, d in lost.items()}
     return report
 
 

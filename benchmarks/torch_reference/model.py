@@ -380,11 +380,38 @@ def prepare(tm: TorchFusionModel, frames: schema.SensorFrames, gnss: schema.Gnss
     return Prepared(u_hat, frames.dt, q, measurement_input, gnss.z, usable(gnss), gnss.latency)
 
 
+def _lost(lost_s: torch.Tensor, offset: torch.Tensor, previous: torch.Tensor,
+          gain: torch.Tensor, measured: torch.Tensor, cycle_s: torch.Tensor, limits):
+    """One group's recovery clock (``jf._lost``): (reset now ``[...]``, seconds lost
+    ``[...]``, offset to remember ``[..., K]``).
+
+    Args:
+      lost_s: ``[...]`` seconds the group has been lost; offset: ``[..., K]`` this
+        epoch's innovation of the group; previous: ``[..., K]`` the last refused one.
+      gain: ``[..., K]`` the group's gains; measured: ``[...]`` bool, a usable fix of it.
+      cycle_s: ``[...]`` the cycle's length, s; limits: (size, agreement), as
+        ``jf.RECOVERY_POSITION`` and ``jf.RECOVERY_HEADING``.
+    """
+    size, agreement = limits
+    refused = (measured & (torch.linalg.vector_norm(offset, dim=-1) > size)
+               & (gain.amax(-1) < jf._REFUSED_GAIN))
+    agrees = ((torch.linalg.vector_norm(offset - previous, dim=-1) < agreement)
+              | (lost_s == 0.0))
+    counted = torch.where(agrees, lost_s + cycle_s, cycle_s)
+    # An accepted fix resets the clock; an epoch without a usable fix leaves it alone.
+    lost_s = torch.where(refused, counted, torch.where(measured, 0.0, lost_s))
+    reset = lost_s >= jf.RECOVERY_S
+    return (reset, torch.where(reset, 0.0, lost_s),
+            torch.where(refused[..., None], offset, previous))
+
+
 def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     """The recurrent part of ``jf.cycle``: rollout, the fix's innovation against the state
     at its measurement time, the chassis speed's against X_pred where no usable GNSS speed
     exists, networks, gated update (every cycle; zero innovation where nothing was
-    measured); epochs that are not usable hold both LSTMs.
+    measured), the recovery when lost (:func:`_lost`: fixes refused with a consistent
+    innovation for ``jf.RECOVERY_S`` reset x, y or psi to them, gain 1 there); epochs
+    that are not usable hold both LSTMs and leave the recovery clocks alone.
 
     Returns:
       (the next :class:`jaxfuse.filter.FilterCarry`, :class:`jaxfuse.filter.FilterOutputs`).
@@ -410,6 +437,18 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     measurement_lstm, feature, logits = tm.measure(carry.measurement_lstm, p.measurement_input)
     fusion_lstm, o = tm.fuse(carry.fusion_lstm, feature, window, innovation)
     x_upd = gated_update(x_pred, o, r)  # r = 0 where nothing was measured
+    # Recovery when lost (jf._lost): fixes refused for RECOVERY_S with a consistent
+    # innovation reset x, y or psi to them (the gated update with an infinite logit).
+    cycle_s = p.dt.sum(-1)
+    w = torch.sigmoid(o)
+    reset_xy, lost_xy, offset_xy = _lost(
+        carry.lost_s[..., 0], r[..., :2], carry.lost_offset[..., :2], w[..., :2],
+        from_gnss[..., 0] & from_gnss[..., 1], cycle_s, jf.RECOVERY_POSITION)
+    reset_psi, lost_psi, offset_psi = _lost(
+        carry.lost_s[..., 1], r[..., _HEADING:], carry.lost_offset[..., 2:], w[..., _HEADING:],
+        from_gnss[..., _HEADING], cycle_s, jf.RECOVERY_HEADING)
+    reset = torch.stack([reset_xy, reset_xy, torch.zeros_like(reset_xy), reset_psi], dim=-1)
+    x_upd = torch.where(reset, gated_update(x_pred, torch.full_like(o, math.inf), r), x_upd)
 
     def hold(new, old):
         return tuple(torch.where(available, n, o_) for n, o_ in zip(new, old, strict=True))
@@ -419,8 +458,11 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
         motion_window=window,
         measurement_lstm=hold(measurement_lstm, carry.measurement_lstm),
         fusion_lstm=hold(fusion_lstm, carry.fusion_lstm),
+        lost_s=torch.stack([lost_xy, lost_psi], dim=-1),
+        lost_offset=torch.cat([torch.where(reset_xy[..., None], 0.0, offset_xy),
+                               torch.where(reset_psi[..., None], 0.0, offset_psi)], dim=-1),
     )
-    gain = torch.where(observed, torch.sigmoid(o), 0.0)
+    gain = torch.where(observed, torch.where(reset, 1.0, w), 0.0)
     measurement = torch.where(observed, z, torch.nan)
     return next_carry, jf.FilterOutputs(predicted, x_upd, logits, gain, measurement)
 
@@ -438,7 +480,24 @@ def init_carry(tm: TorchFusionModel, initial_state: torch.Tensor) -> jf.FilterCa
         motion_window=zeros(tm.motion_window, tm.motion_feature_dim),
         measurement_lstm=(zeros(tm.measurement_net.cell.hidden_size),) * 2,
         fusion_lstm=(zeros(tm.fusion_net.cell.hidden_size),) * 2,
+        lost_s=zeros(2),
+        lost_offset=zeros(3),
     )
+
+
+def carry_from_jaxfuse(carry: jf.FilterCarry, device: torch.device | str = "cpu"
+                       ) -> jf.FilterCarry:
+    """A jaxfuse :class:`jaxfuse.filter.FilterCarry` (jax or numpy arrays) as the
+    reference's (torch tensors, the same dtypes), every field: state, motion window, both LSTM
+    carries (c, h) and the recovery clocks (lost_s, lost_offset). A handed-over filter
+    continues exactly where the other one was, a half-counted recovery included."""
+    return to_torch(jf.FilterCarry(*carry), device)  # a carry of fewer fields fails
+
+
+def carry_to_jaxfuse(carry: jf.FilterCarry) -> jf.FilterCarry:
+    """The reference's carry as jaxfuse's (jax arrays), every field; see
+    :func:`carry_from_jaxfuse`."""
+    return jax.tree.map(jax.numpy.asarray, to_numpy(jf.FilterCarry(*carry)))
 
 
 def cycle(tm: TorchFusionModel, carry: jf.FilterCarry, inputs: jf.CycleInputs):
