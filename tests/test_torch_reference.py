@@ -12,6 +12,7 @@ import pytest
 
 from configs import tiny
 from conftest import synthetic_drive
+from jaxfuse import filter as jf
 from jaxfuse import schema, training
 
 torch = pytest.importorskip(
@@ -26,13 +27,87 @@ LATENCIES = [0.0, 0.085]  # s: none, and a fix age between prediction steps (int
 
 @pytest.mark.parametrize("latency", LATENCIES)
 def test_outputs_agree_with_jaxfuse(model, params, latency):
-    """Scan and streaming outputs over 20 cycles with missing epochs, fixes whose flags
-    deny geometry, NaN components and uneven steps, with and without fix latency."""
+    """Scan and streaming outputs and final carries over 20 cycles with missing epochs,
+    fixes whose flags deny geometry, NaN components and uneven steps, with and without fix
+    latency; and over 70 cycles of a filter started 150 m and 0.6 rad off consistent
+    fixes, which the recovery rule resets (the streaming filters swap carries on the
+    way)."""
     report = tr.check_equality(model, params, latency=latency)
-    assert set(report) >= {"predicted", "updated", "validity_logits", "gain", "measurement",
-                           "streaming_updated", "streaming_gain", "streaming_measurement"}
+    names = {"predicted", "updated", "validity_logits", "gain", "measurement",
+             "streaming_updated", "streaming_gain", "streaming_measurement",
+             "carry_lost_s", "carry_lost_offset", "streaming_carry_lost_s"}
+    assert set(report) >= names | {f"recovery_{name}" for name in names}
     worst = {name: d["rel"] for name, d in report.items() if d["rel"] > TOLERANCE}
     assert not worst, tr.format_report(report)
+
+
+RECOVERY_HANDOFF = tr.checks.RECOVERY_CYCLES // 3
+
+
+def test_the_recovery_resets_both_filters_at_the_same_cycles(model, params):
+    """Started LOST_BY off fixes that agree with one another, with gains that refuse
+    them, both implementations (scan and streaming, the streaming ones after swapping
+    carries with the recovery clocks part counted) stay lost until the clocks reach
+    RECOVERY_S on usable epochs, then reset the position and later the heading to the
+    fix, once each, at the same cycles; a filter on track is never reset."""
+    cycles = tr.recovery_cycles(latency=0.0)
+    refusing = tr.refusing_params(params)
+    lost = np.add(tr.START, tr.LOST_BY).astype(np.float32)
+    report, outputs = tr.compare(model, refusing, cycles, lost, handoff=RECOVERY_HANDOFF)
+    worst = {name: d["rel"] for name, d in report.items() if d["rel"] > TOLERANCE}
+    assert not worst, tr.format_report(report)
+
+    found = {name: tr.resets(out) for name, out in outputs.items()}
+    position, heading = found["jax"]["position"], found["jax"]["heading"]
+    assert len(position) == 1 and len(heading) == 1, found
+    for name, got in found.items():
+        np.testing.assert_array_equal(got["position"], position, err_msg=name)
+        np.testing.assert_array_equal(got["heading"], heading, err_msg=name)
+    # The clock counted usable epochs for RECOVERY_S, after the handoff.
+    assert position[0] > RECOVERY_HANDOFF and heading[0] > RECOVERY_HANDOFF
+    usable_s = np.where(np.asarray(schema.usable(cycles.gnss)),
+                        cycles.frames.dt.sum(-1), 0.0)
+    assert usable_s[: position[0] + 1].sum() >= 5.0  # jf.RECOVERY_S
+
+    z = cycles.gnss.z
+    for name, out in outputs.items():
+        error = np.hypot(*(out.updated[:, :2] - z[:, :2]).T)
+        n, k = position[0], heading[0]
+        # Lost until the reset (the wild fix aside): the gains never brought it back.
+        assert np.nanmin(error[tr.checks.WILD_CYCLE + 1 : n]) > 100.0, name
+        np.testing.assert_allclose(out.updated[n, :2], z[n, :2], atol=1e-3, err_msg=name)
+        np.testing.assert_allclose(out.updated[k, 3], z[k, 3], atol=1e-5, err_msg=name)
+        np.testing.assert_array_equal(out.gain[n, :2], 1.0)
+        assert out.gain[n, 3] < 0.5 and out.gain[k, 0] < 0.5
+
+    # The batched torch filter (the training path) resets the lost vehicle alone.
+    tm = tr.from_jaxfuse(model, refusing)
+    batch = tr.to_torch(jax.tree.map(lambda a: np.stack([a, a]), cycles))
+    starts = torch.as_tensor(np.stack([lost, np.asarray(tr.START, np.float32)]))
+    carry, out = tr.make_run(tm)(tr.init_carry(tm, starts), batch)
+    gain = out.gain.numpy()
+    np.testing.assert_allclose(gain[0], outputs["torch"].gain, rtol=1e-6, atol=1e-7)
+    assert not (gain[1] == 1.0).any()
+    assert carry.lost_s.shape == (2, 2) and carry.lost_offset.shape == (2, 3)
+
+
+def test_carries_convert_both_ways(model, params):
+    """Every field of a jaxfuse carry survives the trip to torch and back (mid-recovery:
+    the clocks and offsets non-zero), and a carry without the recovery fields is refused."""
+    cycles = tr.recovery_cycles(RECOVERY_HANDOFF, latency=0.0)
+    refusing = tr.refusing_params(params)
+    carry = jf.init_carry(model, jnp.asarray(np.add(tr.START, tr.LOST_BY), jnp.float32))
+    carry, _ = jf.make_run(model)(refusing, carry, jax.tree.map(jnp.asarray, cycles))
+    assert (np.asarray(carry.lost_s) > 0).all() and (np.asarray(carry.lost_offset) != 0).all()
+    there = tr.carry_from_jaxfuse(carry)
+    assert all(isinstance(t, torch.Tensor) for t in jax.tree.leaves(there))
+    back = tr.carry_to_jaxfuse(there)
+    assert jax.tree.structure(back) == jax.tree.structure(carry)
+    for a, b in zip(jax.tree.leaves(carry), jax.tree.leaves(back), strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(TypeError):
+        tr.carry_from_jaxfuse(tuple(carry)[:4])
 
 
 def test_the_check_covers_latency_and_the_geometry_gate():

@@ -23,9 +23,13 @@ fixes whose flags deny geometry, ``schema.usable``, hold both LSTMs and their fi
 used; NaN components of z give zero innovation and gain 0). Where no usable GNSS speed
 exists the chassis measures the speed (the cycle's last corrected control speed, against
 X_pred), so the gated update runs every cycle; ``FilterOutputs.measurement`` is the z
-each update used, NaN where nothing was measured. It mirrors the filter's computation and takes its
-inputs as given: host-side checks that jaxfuse's entry points run before the jitted
-filter are not repeated here.
+each update used, NaN where nothing was measured. The recovery when lost (``jf._lost``):
+fixes refused (gains below 1/2) with a consistent innovation for ``jf.RECOVERY_S`` of
+usable epochs reset x, y or psi to them (gain 1 there), with the clocks and the last
+refused innovations in the carry (``lost_s``, ``lost_offset``; :func:`carry_from_jaxfuse`
+and :func:`carry_to_jaxfuse` convert a whole carry either way). It mirrors the filter's
+computation and takes its inputs as given: host-side checks that jaxfuse's entry points
+run before the jitted filter are not repeated here.
 
 Modules:
 
@@ -45,7 +49,9 @@ Modules:
   ``jaxfuse.training.make_optimizer``.
 * :mod:`.checks`: :func:`check_equality` and :func:`check_loss_equality` run the same
   inputs through jaxfuse and the reference with copied weights and return the largest
-  differences.
+  differences; :func:`compare` does one segment (:func:`check_cycles`, or
+  :func:`recovery_cycles` with :func:`refusing_params`, where the recovery rule fires)
+  and returns the outputs too (:func:`resets` finds the recovery's cycles).
 
 Where it differs from jaxfuse, and why:
 
@@ -73,16 +79,24 @@ torch tensors here. Units are jaxfuse's (SI).
 
 from .checks import (
     LATENCY,
+    LOST_BY,
+    START,
     check_cycles,
     check_equality,
     check_loss_equality,
+    compare,
     format_report,
     perturbed_params,
+    recovery_cycles,
+    refusing_params,
+    resets,
     with_receiver_flags,
 )
 from .model import (
     GNSS_INPUT_DIM,
     TorchFusionModel,
+    carry_from_jaxfuse,
+    carry_to_jaxfuse,
     cycle,
     default_device,
     init_carry,
@@ -110,12 +124,17 @@ from .weights import from_jaxfuse, jaxfuse_tree, load_params
 __all__ = [
     "GNSS_INPUT_DIM",
     "LATENCY",
+    "LOST_BY",
+    "START",
     "TorchFusionModel",
     "apply_gradients",
     "batch_loss",
+    "carry_from_jaxfuse",
+    "carry_to_jaxfuse",
     "check_cycles",
     "check_equality",
     "check_loss_equality",
+    "compare",
     "cycle",
     "default_device",
     "fix_truth",
@@ -131,6 +150,9 @@ __all__ = [
     "make_step",
     "make_train_step",
     "perturbed_params",
+    "recovery_cycles",
+    "refusing_params",
+    "resets",
     "run",
     "segment_losses",
     "state_at_fix",

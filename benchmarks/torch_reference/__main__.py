@@ -40,8 +40,10 @@ def main():
     batch = datasets.generate_split(config.data, "train_short", 0, args.segments)
     print(f"config {args.config}, latency {args.latency} s, torch {torch.__version__}, "
           f"jax {jax.__version__}")
-    print("outputs, 20 cycles of 20 predictions (missing epochs, fixes without geometry, "
-          "NaN components):")
+    print("outputs and final carries, 20 cycles of 20 predictions (missing epochs, fixes "
+          "without geometry, NaN components); recovery_*: 70 cycles started 150 m and 0.6 rad "
+          "off consistent fixes, gains refusing them, until the recovery rule resets x, y "
+          "and psi (streaming filters swap carries after 23 cycles):")
     print(tr.format_report(tr.check_equality(model, params, latency=args.latency)))
     print(f"loss and gradient, {args.segments} simulated 5 s segments (not augmented):")
     print(tr.format_report(tr.check_loss_equality(model, params, config.loss, batch)))

@@ -34,6 +34,7 @@ START = (1.0, -2.0, 10.0, 0.5)  # the checks' initial state (and the recovery's 
 # as after a long outage: beyond both recovery sizes (jf.RECOVERY_POSITION, _HEADING).
 LOST_BY = (150.0, 0.0, 0.0, 0.6)
 RECOVERY_CYCLES = 70  # 14 s at R = 20, about 8 s of usable fixes: both groups reset
+REFUSING_SHIFT = -5.0  # FusionNet's output bias in the recovery check: gains ~0.0025
 WILD_CYCLE = 6  # a lone wild fix (+60 m in x) among the consistent ones restarts the clock
 
 
@@ -52,6 +53,21 @@ def perturbed_params(model: nets.FusionModel, seed: int = 0, scale: float = 0.05
         net[layer] = dense
         inner[name] = net
     return {"params": inner}
+
+
+def refusing_params(params, shift: float = REFUSING_SHIFT):
+    """``params`` with FusionNet's output bias moved by ``shift``: a filter that has
+    learned to refuse fixes far from its state (gains near sigmoid(-6), 0.25 %), so that a
+    filter started :data:`LOST_BY` off stays lost (with the gains of 1/4 of an untrained
+    one it would converge on its own before the recovery clock ran out) and only the
+    recovery rule brings it back."""
+    inner = dict(params["params"])
+    fusion = dict(inner["fusion_net"])
+    output = dict(fusion["output"])
+    output["bias"] = output["bias"] + shift
+    fusion["output"] = output
+    inner["fusion_net"] = fusion
+    return {**params, "params": inner}
 
 
 def check_cycles(num_cycles: int = 20, r: int = 20, seed: int = 0,
@@ -93,7 +109,7 @@ def recovery_cycles(num_cycles: int = RECOVERY_CYCLES, r: int = 20, seed: int = 
     with one another: the state the cycle's controls (u from the frames, no MotionNet
     correction) give from :data:`START`, at each fix's measurement time, plus small noise
     (0.3 m, 0.1 m/s, 0.005 rad), and one wild fix (+60 m in x) at :data:`WILD_CYCLE`. A
-    filter started :data:`LOST_BY` off refuses them (the untrained gains are below 1/2)
+    filter started :data:`LOST_BY` off with :func:`refusing_params` refuses them
     until its recovery clocks reach ``jf.RECOVERY_S``, on usable epochs only (missing
     epochs, fixes without geometry and NaN headings hold them; the wild fix restarts the
     position's); then the position and the heading are reset to the fixes."""
@@ -211,9 +227,9 @@ def check_equality(model: nets.FusionModel, params, num_cycles: int = 20, r: int
     reference with copied weights (:func:`compare`, on the CPU).
 
     The first starts at :data:`START`; the second (``recovery`` cycles, none if 0) starts
-    :data:`LOST_BY` off its consistent fixes, so the recovery rule resets the position
-    and the heading, and its streaming filters swap carries a third of the way in (their
-    recovery clocks then half counted).
+    :data:`LOST_BY` off its consistent fixes, with :func:`refusing_params`, so the
+    recovery rule resets the position and the heading, and its streaming filters swap
+    carries a third of the way in (their recovery clocks then part counted).
 
     Returns:
       ``{output: {"max_abs": ..., "rel": ...}}`` for predicted (m, m/s, rad), updated,
@@ -228,8 +244,9 @@ def check_equality(model: nets.FusionModel, params, num_cycles: int = 20, r: int
     report, _ = compare(model, params, check_cycles(num_cycles, r, seed, latency), START,
                         tm=tm)
     if recovery:
-        lost, _ = compare(model, params, recovery_cycles(recovery, r, seed, latency),
-                          np.add(START, LOST_BY), handoff=recovery // 3, tm=tm)
+        lost, _ = compare(model, refusing_params(params),
+                          recovery_cycles(recovery, r, seed, latency),
+                          np.add(START, LOST_BY), handoff=recovery // 3)
         report |= {f"recovery_{name}": d for name, d in lost.items()}
     return report
 
@@ -285,5 +302,5 @@ def with_receiver_flags(batch: schema.Drive, latency: float = LATENCY) -> schema
 
 
 def format_report(report: dict[str, dict[str, float]]) -> str:
-    return "\n".join(f"  {name:<26} max abs diff {d['max_abs']:.3e}   rel {d['rel']:.3e}"
+    return "\n".join(f"  {name:<42} max abs diff {d['max_abs']:.3e}   rel {d['rel']:.3e}"
                      for name, d in report.items())
