@@ -46,7 +46,7 @@ def motion_step(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
     Returns:
       ``[..., 4]`` X_k, heading wrapped to [-pi, pi).
     """
-    dt = jnp.asarray(dt, state.dtype)
+    dt = jnp.asarray(dt)
     psi = state[..., _HEADING]
     increment = jnp.stack(
         [jnp.cos(psi) * u[..., 0], jnp.sin(psi) * u[..., 0], u[..., 1], u[..., 2]], axis=-1
@@ -70,7 +70,7 @@ def rollout(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
     Returns:
       ``[..., R, 4]`` the state after each step, heading wrapped.
     """
-    dt = jnp.broadcast_to(jnp.asarray(dt, state.dtype), u.shape[:-1])
+    dt = jnp.broadcast_to(jnp.asarray(dt), u.shape[:-1])
     speed = state[..., None, 2] + jnp.cumsum(u[..., 1] * dt, axis=-1)
     heading = state[..., None, _HEADING] + jnp.cumsum(u[..., 2] * dt, axis=-1)
     heading_before = jnp.concatenate(
@@ -85,7 +85,7 @@ def rollout(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
 def motion_jacobian(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
     """d motion_step / d state, ``[..., 4, 4]`` (for the EKF baselines); dt as in
     :func:`motion_step`."""
-    dt = jnp.asarray(dt, state.dtype)
+    dt = jnp.asarray(dt)
     psi = state[..., _HEADING]
     travel = u[..., 0] * dt
     eye = jnp.broadcast_to(jnp.eye(4, dtype=state.dtype), (*psi.shape, 4, 4))

@@ -15,7 +15,8 @@ import pytest
 
 from configs import tiny
 from conftest import synthetic_drive
-from jaxfuse import training
+from jaxfuse import filter as jf
+from jaxfuse import nets, training
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -47,11 +48,18 @@ def _params_equal(a, b):
     )
 
 
-def test_training_reduces_the_loss_and_logs_metrics(uninterrupted):
+def test_training_reduces_the_loss_and_logs_metrics(uninterrupted, data):
+    """The validation loss (dropout and randomisation off) falls from the initial
+    parameters; the logged training losses are of randomised batches, too noisy over a
+    few steps to compare."""
     workdir, state = uninterrupted
+    config = tiny.get_config()
+    model = nets.make_model(config.model)
+    eval_loss = training.make_eval_loss(model, config.loss)
+    initial = jf.init_params(model, jax.random.key(config.seed))
+    before = float(eval_loss(initial, data.validation).total)
+    assert float(eval_loss(state.params, data.validation).total) < before
     rows = [eval(line, {"NaN": float("nan")}) for line in (workdir / "metrics.jsonl").open()]
-    losses = [r["loss"] for r in rows if "loss" in r and r["stage"] == 0]
-    assert losses[-1] < losses[0]
     assert all({"step", "loss"} <= r.keys() for r in rows if "loss" in r)
     assert any("validation_loss" in r for r in rows)
     assert list((workdir / "tensorboard").glob("events.out.tfevents.*"))
