@@ -97,7 +97,7 @@ def get_augment_config() -> ml_collections.ConfigDict:
 
 
 def get_baselines_config() -> ml_collections.ConfigDict:
-    """Fitting the tuned EKF and training Agrobot (jaxfuse.evaluate.prepare_baselines)."""
+    """Fitting the tuned EKF and training Agrobot (jaxfuse.baselines.prepare)."""
     b = ml_collections.ConfigDict()
     b.ekf_fit_steps = 150  # Adam steps on the EKF's noise parameters
     b.agrobot_steps = 1500  # TCN steps at batch 64 (its code trains 3000 epochs)

@@ -53,6 +53,7 @@ import numpy as np
 from jaxfuse import filter as jf
 from jaxfuse import metrics, schema
 from jaxfuse.baselines import Method, agrobot, ekf, gnss, run_method
+from jaxfuse.baselines.prepare import AGROBOT_DIR, EKF_FILE
 
 METHOD_LABELS = {
     "gnss": "GNSS",
@@ -66,8 +67,6 @@ METHOD_LABELS = {
 # Update-rate ablation: GNSS decimation factor of each learned-filter row (5 Hz data).
 RATE_FACTORS = {"ours_5hz": 1, "ours_2.5hz": 2, "ours_1hz": 5}
 TRIP_METHODS = ("gnss", "ekf_tuned", "ours_5hz")
-EKF_FILE = "ekf_tuned.json"  # in WORKDIR/baselines, as jaxfuse.baselines.prepare writes them
-AGROBOT_DIR = "agrobot"
 
 
 def learned_method(model, params) -> Method:

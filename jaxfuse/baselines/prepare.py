@@ -122,28 +122,26 @@ def directory_lock(directory: Path, timeout_s: float = 3600.0,
             lock.unlink(missing_ok=True)
 
 
-def ekf_ready(path: Path) -> bool:
-    """Whether ``path`` holds valid tuned-EKF params; a damaged file is reported."""
+def _loads(load, path: Path, what: str) -> bool:
+    """Whether ``load(path)`` reads a valid file; a damaged one is reported."""
     try:
-        ekf.load_params(path)
+        load(path)
     except FileNotFoundError:
         return False
     except integrity.DamagedFileError as e:
-        print(f"Tuned EKF: {e}; fitting it again")
+        print(f"{what}: {e}; fitting it again")
         return False
     return True
+
+
+def ekf_ready(path: Path) -> bool:
+    """Whether ``path`` holds valid tuned-EKF params; a damaged file is reported."""
+    return _loads(ekf.load_params, path, "Tuned EKF")
 
 
 def agrobot_ready(directory: Path) -> bool:
     """Whether ``directory`` holds valid Agrobot weights; a damaged file is reported."""
-    try:
-        agrobot.load(directory)
-    except FileNotFoundError:
-        return False
-    except integrity.DamagedFileError as e:
-        print(f"Agrobot: {e}; training it again")
-        return False
-    return True
+    return _loads(agrobot.load, directory, "Agrobot")
 
 
 def training_drives(config: ml_collections.ConfigDict) -> list[schema.Drive]:
