@@ -25,7 +25,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import shutil
 import time
@@ -498,8 +497,9 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     eval_loss = make_eval_loss(model, config.loss)
     validation = shard_batch(data.validation, mesh)
     writer = MetricsWriter(workdir)
-    data_digest = hashlib.sha256(json.dumps(config.data.to_dict(), sort_keys=True,
-                                            default=repr).encode()).hexdigest()
+    from jaxfuse.sim import datasets  # the same digest keys the simulated data's caches
+
+    data_digest = datasets.config_hash(config.data)
     end = total_steps if stop_after is None else min(stop_after, total_steps)
     first = int(state.step)
     bar = tqdm(total=total_steps, initial=first, desc="train", unit="step", dynamic_ncols=True)
