@@ -1,6 +1,7 @@
 """Per-cycle latency of the filters (R predictions + 1 update), as an online localizer runs.
 
     python benchmarks/latency.py [--config configs/paper.py] [--json PATH] [--quick]
+        [--torch_threads N] [--latency_methods ours,ours_exported,...] [--latency_core N]
 
 * streaming: one jitted call per cycle (a run over one cycle) from the host, each result
   ready (``block_until_ready``) before the next call; batch 1.
@@ -14,6 +15,21 @@ compensate latency).
 Methods: the learned filter, both EKFs and Agrobot, each behind the baselines' ``Method``
 interface (untrained weights: the timing does not depend on them).
 
+``ours_exported`` rows time the same learned filter (the same weights) exported with
+:mod:`jaxfuse.export` and run by :mod:`jaxfuse.deploy`, in this process beside the ``ours``
+rows: streaming calls ``step_compiled`` (the ahead-of-time compiled step on packed arrays,
+the carry donated) once per cycle, each result ready before the next; scan calls
+``scan_compiled`` over the cycles. Its "compile s" is ``deploy.load``'s (both artifacts),
+and the JSON's ``ours_exported_equality`` gives the largest difference between its
+outputs and the in-process scan's. Its rows are timed right after the ``ours`` rows of
+the same R, and the ratios of median times (``ours_exported : ours``, ``torch_ours :
+ours_exported``) are printed and kept in the JSON beside ``torch_ours : ours``.
+
+``--latency_core N`` runs the batch-1 jax rows (every method's streaming and scan) with
+every thread of the process on core N and synchronous CPU dispatch, as a deployed
+localizer would run (see :mod:`jaxfuse.deploy`); without it they run as a plain process
+does, on every core with jax's asynchronous dispatch.
+
 When torch is importable, ``torch_ours`` rows time the PyTorch reference of the learned
 filter (the ``benchmarks/torch_reference`` package, eager, on CUDA when torch sees a GPU) at the
 same R: streaming (its ``step`` once per cycle, batch 1) and scan (its ``run`` over the
@@ -25,20 +41,51 @@ holds both (``torch_equality``, ``torch_ours_to_ours``) and torch's version and 
 
 from __future__ import annotations
 
-import argparse
+import contextlib
 import json
 import os
+import tempfile
+from pathlib import Path
 
 import common
 import jax
 import jax.numpy as jnp
 import numpy as np
+from absl import flags
 
-from jaxfuse import evaluate, nets
+from jaxfuse import cli, deploy, evaluate, export, nets
 from jaxfuse import filter as jf
 from jaxfuse.baselines import agrobot, ekf
 
 TORCH_AVAILABLE = common.torch_available()
+METHODS = ("ours", "ours_exported", "ekf_paper", "ekf_tuned", "agrobot")
+
+_METHODS = flags.DEFINE_list("latency_methods", list(METHODS),
+                             f"which methods to time, of {', '.join(METHODS)} (torch_ours "
+                             f"runs with ours when torch is installed)")
+_CORE = flags.DEFINE_integer(
+    "latency_core", None, "time the batch-1 jax rows (streaming and scan) on this one CPU "
+    "core, with synchronous CPU dispatch (JAX_CPU_ENABLE_ASYNC_DISPATCH=false), as a "
+    "deployed localizer would run; the batched and torch rows keep every core")
+cli.uses(cli.CONFIG, cli.JSON, cli.QUICK, cli.TORCH_THREADS)
+
+
+@contextlib.contextmanager
+def on_core(core: int | None):
+    """Every thread of this process on CPU ``core`` inside the block (nothing if None)."""
+    if core is None:
+        yield
+        return
+    threads = [int(t) for t in os.listdir("/proc/self/task")]
+    before = {t: os.sched_getaffinity(t) for t in threads}
+    try:
+        for t in threads:
+            os.sched_setaffinity(t, {core})
+        yield
+    finally:
+        for t, cores in before.items():
+            with contextlib.suppress(OSError):  # a thread that has ended since
+                os.sched_setaffinity(t, cores)
 
 
 def _row(method, mode, r, batch, per_cycle_s, compile_s):
@@ -71,11 +118,13 @@ def bench_method(name: str, method, r: int, num_cycles: int, repeats: int, batch
             out.updated.block_until_ready()
         return c
 
-    per_cycle = common.timed(streaming, repeats) / num_cycles
+    with on_core(_CORE.value):
+        per_cycle = common.timed(streaming, repeats) / num_cycles
     rows.append(_row(name, "streaming", r, 1, per_cycle, compile_s))
 
     _, compile_s = common.timed_once(lambda: run(carry, cycles))
-    per_cycle = common.timed(lambda: run(carry, cycles), repeats) / num_cycles
+    with on_core(_CORE.value):
+        per_cycle = common.timed(lambda: run(carry, cycles), repeats) / num_cycles
     rows.append(_row(name, "scan", r, 1, per_cycle, compile_s))
 
     for batch in batches:
@@ -89,6 +138,43 @@ def bench_method(name: str, method, r: int, num_cycles: int, repeats: int, batch
         row["vehicle_cycles_per_s"] = float(batch * num_cycles / np.median(per_call))
         rows.append(row)
     return rows
+
+
+def bench_exported(model, params, model_config, r: int, num_cycles: int, repeats: int,
+                   folder: Path):
+    """Streaming and scan rows of the learned filter exported (:mod:`jaxfuse.export`) and
+    run by :mod:`jaxfuse.deploy`, and the largest difference from the in-process scan."""
+    export.export(model, params, model_config, folder, r=r, scan_cycles=num_cycles)
+    exported, load_s = common.timed_once(lambda: deploy.load(folder, validate=False),
+                                         wait=lambda _: None)
+    cycles = common.synthetic_cycles(num_cycles, r)
+    frames, gnss = export.pack_cycles(cycles)
+    one_frames, one_gnss = jax.device_put(frames[0]), jax.device_put(gnss[0])
+    carry = exported.init_carry(np.zeros(4))
+    step, scan = exported.step_compiled, exported.scan_compiled
+
+    def streaming():
+        c = jnp.array(carry)  # a buffer of its own: each call donates the carry it is given
+        for _ in range(num_cycles):
+            c, out = step(c, one_frames, one_gnss)
+            out.block_until_ready()
+        return c
+
+    step(jnp.array(carry), one_frames, one_gnss)[1].block_until_ready()
+    with on_core(_CORE.value):
+        per_cycle = common.timed(streaming, repeats) / num_cycles
+    rows = [_row("ours_exported", "streaming", r, 1, per_cycle, load_s)]
+    _, out = scan(jnp.array(carry), frames, gnss)
+    with on_core(_CORE.value):
+        per_cycle = common.timed(lambda: scan(jnp.array(carry), frames, gnss),
+                                 repeats) / num_cycles
+    rows.append(_row("ours_exported", "scan", r, 1, per_cycle, load_s))
+    _, reference = jf.make_run(model, validate=False)(
+        params, jf.init_carry(model, jnp.zeros(4)), jax.tree.map(jnp.asarray, cycles))
+    got = exported.unpack_outputs(out)
+    difference = max(float(np.nanmax(np.abs(got[k] - np.asarray(getattr(reference, k)))))
+                     for k in ("predicted", "updated", "gain", "validity_logits"))
+    return rows, difference
 
 
 def bench_torch_ours(model, params, r: int, num_cycles: int, repeats: int):
@@ -153,55 +239,73 @@ def methods(model_config) -> dict:
     }
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=common.DEFAULT_CONFIG,
-                        help="a config file (path[:argument], as train.py's --config)")
-    parser.add_argument("--json", default=None)
-    parser.add_argument("--quick", action="store_true", help="fewer repetitions and rates")
-    parser.add_argument("--torch-threads", type=int, default=os.cpu_count(),
-                        help="torch intra-op threads for the torch_ours rows")
-    args = parser.parse_args()
-
-    rates = (20,) if args.quick else (20, 40, 100)
-    repeats = 5 if args.quick else 20
+def main(argv):
+    """Time every method (see the module doc) and print the table."""
+    del argv
+    quick = cli.QUICK.value
+    unknown = sorted(set(_METHODS.value) - set(METHODS))
+    if unknown:
+        raise ValueError(f"--latency_methods: unknown {unknown}; expected some of {METHODS}")
+    rates = (20,) if quick else (20, 40, 100)
+    repeats = 5 if quick else 20
+    if _CORE.value is not None:  # before the CPU client exists
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
     rows = []
-    model_config = common.load_config(args.config, model=True)
+    model_config = cli.config_or("paper").model
+    env = common.environment() | {"latency_core": _CORE.value}
+    exported_dir = tempfile.TemporaryDirectory()
     for name, method in methods(model_config).items():
+        if name not in _METHODS.value and not (name == "ours" and "ours_exported" in
+                                                 _METHODS.value):
+            continue
         # Agrobot updates once per 20-frame window by design: R = 20 only.
         for r in rates if name != "agrobot" else (20,):
             full = (1, 64) if name == "agrobot" else (1, 64, 1024)  # its TCN is slow at 1024
-            batches = (1, 64) if args.quick else (full if r == 20 else ())
-            rows += bench_method(name, method, r, num_cycles=100, repeats=repeats,
-                                 batches=batches)
-
-    env = common.environment()
-    if TORCH_AVAILABLE:  # after the jax rows, so torch's threads never compete with them
+            batches = (1, 64) if quick else (full if r == 20 else ())
+            if name in _METHODS.value:
+                rows += bench_method(name, method, r, num_cycles=100, repeats=repeats,
+                                     batches=batches)
+            if name == "ours" and "ours_exported" in _METHODS.value:  # right after ours
+                model = nets.make_model(model_config)
+                exported_rows, difference = bench_exported(
+                    model, method.params, model_config, r, 100, repeats,
+                    Path(exported_dir.name) / f"r{r}")
+                rows += exported_rows
+                env.setdefault("ours_exported_equality", {})[str(r)] = difference
+                print(f"ours_exported at R = {r}: largest difference from the in-process "
+                      f"scan {difference:.3g}")
+    exported_dir.cleanup()
+    run_torch = TORCH_AVAILABLE and "ours" in _METHODS.value
+    if run_torch:  # after the jax rows, so torch's threads never compete with them
         torch_rows, extras = torch_section(model_config, rates, 100, repeats,
-                                           args.torch_threads)
+                                           cli.value_or(cli.TORCH_THREADS, os.cpu_count()))
         rows += torch_rows
         env |= extras
-    else:
+    elif not TORCH_AVAILABLE:
         print("torch is not installed: no torch_ours rows (pip install -e '.[torch]')")
 
     print(json.dumps({k: v for k, v in env.items() if k != "torch_equality"}))  # shown above
-    print(f"{'method':<10} {'mode':<10} {'R':>4} {'batch':>6} {'median ms':>10} {'p90 ms':>9} "
+    print(f"{'method':<14} {'mode':<10} {'R':>4} {'batch':>6} {'median ms':>10} {'p90 ms':>9} "
           f"{'compile s':>10} {'veh-cycles/s':>13}")
     for row in rows:
-        print(f"{row['method']:<10} {row['mode']:<10} {row['R']:>4} {row['batch']:>6} "
+        print(f"{row['method']:<14} {row['mode']:<10} {row['R']:>4} {row['batch']:>6} "
               f"{row['ms_per_cycle_median']:>10.4f} {row['ms_per_cycle_p90']:>9.4f} "
               f"{row['compile_s']:>10.2f} {row.get('vehicle_cycles_per_s', float('nan')):>13.0f}")
-    if TORCH_AVAILABLE:
-        median = {(r["method"], r["mode"], r["R"]): r["ms_per_cycle_median"]
-                  for r in rows if r["batch"] == 1}
-        ratios = {mode: {str(r): median["torch_ours", mode, r] / median["ours", mode, r]
+    median = {(r["method"], r["mode"], r["R"]): r["ms_per_cycle_median"]
+              for r in rows if r["batch"] == 1}
+    for other, base in (("torch_ours", "ours"), ("ours_exported", "ours"),
+                        ("torch_ours", "ours_exported")):
+        if (base, "streaming", rates[0]) not in median or \
+                (other, "streaming", rates[0]) not in median:
+            continue
+        ratios = {mode: {str(r): median[other, mode, r] / median[base, mode, r]
                          for r in rates} for mode in ("streaming", "scan")}
-        env["torch_ours_to_ours"] = ratios
+        env[f"{other}_to_{base}"] = ratios
         for r in rates:
-            print(f"torch_ours : ours at R = {r}: streaming {ratios['streaming'][str(r)]:.2f}, "
+            print(f"{other} : {base} at R = {r}: streaming {ratios['streaming'][str(r)]:.2f}, "
                   f"scan {ratios['scan'][str(r)]:.2f}")
-    common.write_json(args.json, {**env, "results": rows})
+    common.write_json(cli.JSON.value, {**env, "results": rows})
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -1,6 +1,7 @@
 """A two-hour drive (720,000 prediction steps at 100 Hz) through the learned filter.
 
-    python benchmarks/long_drive.py [--config configs/paper.py] [--hours 2] [--json PATH]
+    python benchmarks/long_drive.py [--config configs/paper.py] [--hours 2] [--chunk 500]
+        [--json PATH]
 
 The simulator's trip split, lengthened to ``--hours`` and moved 150 km from its ENU origin,
 runs through each form of the filter, each in its own process so that its peak memory
@@ -18,7 +19,6 @@ not depend on the values.
 
 from __future__ import annotations
 
-import argparse
 import json
 import resource
 import subprocess
@@ -28,13 +28,25 @@ import time
 import common
 import jax
 import numpy as np
+from absl import flags
 
+from jaxfuse import cli, nets, schema
 from jaxfuse import filter as jf
-from jaxfuse import nets, schema
 from jaxfuse.sim import datasets
 from jaxfuse.sim.config import get_data_config
 
 OFFSET = np.array([120e3, -90e3])  # m
+
+_HOURS = flags.DEFINE_float("hours", 2.0, "hours of driving")
+_CHUNK = flags.DEFINE_integer("chunk", 500, "cycles per chunk of the chunked run")
+# How the script runs itself in a subprocess per form of the filter.
+_MODE = flags.DEFINE_enum("long_drive_mode", None, ("scan", "chunked", "streaming"),
+                          "internal: run this one form and print its row as JSON")
+_DEAD_RECKONING = flags.DEFINE_bool("long_drive_dead_reckoning", False,
+                                    "internal: with --long_drive_mode, no GNSS epochs")
+_OFFSET = flags.DEFINE_list("long_drive_offset", None,
+                            "internal: with --long_drive_mode, east,north offset in m")
+cli.uses(cli.CONFIG, cli.JSON)
 
 
 def long_drive(hours: float, dead_reckoning: bool = False, offset=OFFSET) -> schema.Drive:
@@ -52,10 +64,10 @@ def long_drive(hours: float, dead_reckoning: bool = False, offset=OFFSET) -> sch
                           initial_state=state.astype(np.float32))
 
 
-def run_mode(mode: str, config_path: str, hours: float, chunk: int, dead_reckoning: bool,
+def run_mode(mode: str, model_config, hours: float, chunk: int, dead_reckoning: bool,
              offset) -> dict:
     """One form of the filter on the drive; returns timing, memory and its positions."""
-    model = nets.make_model(common.load_config(config_path, model=True))
+    model = nets.make_model(model_config)
     params = jf.init_params(model, jax.random.key(0))
     drive = long_drive(hours, dead_reckoning, offset)
     cycles = schema.drive_cycles(drive)
@@ -102,47 +114,43 @@ def run_mode(mode: str, config_path: str, hours: float, chunk: int, dead_reckoni
     return row
 
 
-def _in_subprocess(args, mode: str, dead_reckoning: bool, offset) -> dict:
-    command = [sys.executable, __file__, "--config", args.config, "--hours", str(args.hours),
-               "--chunk", str(args.chunk), "--_mode", mode, "--_offset", *map(str, offset)]
+def _in_subprocess(mode: str, dead_reckoning: bool, offset) -> dict:
+    command = [sys.executable, __file__, *cli.config_args(), f"--hours={_HOURS.value}",
+               f"--chunk={_CHUNK.value}", f"--long_drive_mode={mode}",
+               f"--long_drive_offset={offset[0]},{offset[1]}"]
     if dead_reckoning:
-        command.append("--_dead_reckoning")
+        command.append("--long_drive_dead_reckoning")
     out = subprocess.run(command, capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=common.DEFAULT_CONFIG,
-                        help="a config file (path[:argument], as train.py's --config)")
-    parser.add_argument("--hours", type=float, default=2.0)
-    parser.add_argument("--chunk", type=int, default=500, help="cycles per chunk")
-    parser.add_argument("--json", default=None)
-    parser.add_argument("--_mode", default=None, help=argparse.SUPPRESS)
-    parser.add_argument("--_dead_reckoning", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--_offset", type=float, nargs=2, default=None, help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args._mode:
-        print(json.dumps(run_mode(args._mode, args.config, args.hours, args.chunk,
-                                  args._dead_reckoning, np.array(args._offset))))
+def main(argv):
+    """Each form of the filter in its own process, then the table (see the module doc)."""
+    del argv
+    hours = _HOURS.value
+    if _MODE.value:
+        model_config = cli.config_or("paper").model
+        print(json.dumps(run_mode(_MODE.value, model_config, hours, _CHUNK.value,
+                                  _DEAD_RECKONING.value,
+                                  np.array([float(v) for v in _OFFSET.value]))))
         return
 
-    near = {dr: np.array(_in_subprocess(args, "chunked", dr, (0.0, 0.0))["updated_xy"])
+    near = {dr: np.array(_in_subprocess("chunked", dr, (0.0, 0.0))["updated_xy"])
             for dr in (False, True)}
     rows = []
     for mode in ("scan", "chunked", "streaming"):
-        row = _in_subprocess(args, mode, False, OFFSET)
+        row = _in_subprocess(mode, False, OFFSET)
         row["drift_vs_origin_m"] = float(np.abs(np.array(row.pop("updated_xy")) -
                                                 near[False]).max())
         if mode != "streaming":  # dead reckoning: the same computation without epochs
-            dr = _in_subprocess(args, mode, True, OFFSET)
+            dr = _in_subprocess(mode, True, OFFSET)
             row["dead_reckoning_drift_m"] = float(np.abs(np.array(dr["updated_xy"]) -
                                                          near[True]).max())
         rows.append(row)
 
     env = common.environment()
     print(json.dumps(env))
-    print(f"{args.hours:g} h drive, {rows[0]['cycles']} cycles, 150 km from the origin")
+    print(f"{hours:g} h drive, {rows[0]['cycles']} cycles, 150 km from the origin")
     print(f"{'mode':<10} {'compile s':>9} {'wall s':>7} {'us/cycle':>9} {'RSS MiB':>8} "
           f"{'(before)':>8} {'XLA temp':>9} {'drift m':>8} {'DR drift m':>10} {'finite':>6}")
     for row in rows:
@@ -151,8 +159,8 @@ def main():
               f"{per_cycle:>9.1f} {row['peak_rss_mib']:>8.0f} {row['rss_before_mib']:>8.0f} "
               f"{row.get('xla_temp_mib', float('nan')):>9.1f} {row['drift_vs_origin_m']:>8.4f} "
               f"{row.get('dead_reckoning_drift_m', float('nan')):>10.4f} {row['finite']!s:>6}")
-    common.write_json(args.json, {**env, "hours": args.hours, "results": rows})
+    common.write_json(cli.JSON.value, {**env, "hours": hours, "results": rows})
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -1,6 +1,6 @@
 """Simulator throughput: segments per second, and the time for the paper's training set.
 
-Usage: ``python benchmarks/simulate_speed.py [--segments 400] [--json PATH]``
+Usage: ``python benchmarks/simulate_speed.py [--segments 400] [--repeats 2] [--json PATH]``
 
 Times ``generate_split`` on the default config for 5 s train-short segments (which simulate
 16 candidate windows per 4 kept, so they are the expensive kind) and 20 s train-long
@@ -10,12 +10,14 @@ segments, single-threaded numpy, and extrapolates to the paper-scale counts (10,
 
 from __future__ import annotations
 
-import argparse
 import time
 
 import common
 
+from jaxfuse import cli
 from jaxfuse.sim import config, datasets
+
+cli.uses(cli.SEGMENTS, cli.REPEATS, cli.JSON)
 
 
 def _rate(cfg, split: str, count: int, repeats: int) -> tuple[float, int]:
@@ -29,15 +31,14 @@ def _rate(cfg, split: str, count: int, repeats: int) -> tuple[float, int]:
     return count / best, drive.truth.shape[1]
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--segments", type=int, default=400, help="segments per timing")
-    parser.add_argument("--repeats", type=int, default=2)
-    parser.add_argument("--json", help="write the figures here")
-    args = parser.parse_args()
+def main(argv) -> None:
+    """Time the simulator; ``--segments`` (default 400) short and a quarter as many long
+    segments per timing, best of ``--repeats`` (default 2)."""
+    del argv
+    segments, repeats = cli.value_or(cli.SEGMENTS, 400), cli.value_or(cli.REPEATS, 2)
     cfg = config.get_data_config("default")
-    short_rate, short_steps = _rate(cfg, "train_short", args.segments, args.repeats)
-    long_rate, long_steps = _rate(cfg, "train_long", args.segments // 4, args.repeats)
+    short_rate, short_steps = _rate(cfg, "train_short", segments, repeats)
+    long_rate, long_steps = _rate(cfg, "train_long", segments // 4, repeats)
     paper = config.get_data_config("paper")
     paper_s = (
         paper.train_short.num_segments / short_rate + paper.train_long.num_segments / long_rate
@@ -63,8 +64,8 @@ def main() -> None:
         f"{long_rate * long_steps:,.0f} steps/s"
     )
     print(f"paper-scale training set ({hours:.0f} h of driving): ~{paper_s / 60:.1f} min")
-    common.write_json(args.json, {**common.environment(), **result})
+    common.write_json(cli.JSON.value, {**common.environment(), **result})
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

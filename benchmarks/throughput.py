@@ -1,7 +1,7 @@
 """Training throughput: the jitted jaxfuse train step against the PyTorch reference's.
 
-    python benchmarks/throughput.py [--config configs/paper.py] [--batches 64 256 1024]
-        [--quick] [--json PATH] [--torch-threads N] [--data-parallel N]
+    python benchmarks/throughput.py [--config configs/paper.py] [--batches 64,256,1024]
+        [--quick] [--json PATH] [--torch_threads N] [--data_parallel N]
 
 One training step (forward over a batch of 5 s segments with dropout on, the loss,
 backward, clipping and AdamW) at each batch size, for:
@@ -31,12 +31,11 @@ step; the compile time (``lower().compile()`` of the jitted step) is reported ap
 Untrained weights, the same on both sides: the time does not depend on them.
 
 torch's threads synchronise at every operation, so on cores shared with other work its
-step can slow down many-fold: time on idle cores, or compare ``--torch-threads 1``.
+step can slow down many-fold: time on idle cores, or compare ``--torch_threads 1``.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -48,13 +47,25 @@ import common
 import jax
 import jax.numpy as jnp
 import numpy as np
+from absl import flags
 
+from jaxfuse import cli, nets, schema, training
 from jaxfuse import filter as jf
-from jaxfuse import nets, schema, training
 from jaxfuse.sim import datasets
 
 TORCH_AVAILABLE = common.torch_available()
 SCHEDULE_STEPS = 1000  # length of the learning-rate schedule (the rate does not change time)
+
+_BATCHES = flags.DEFINE_list("batches", None,
+                             "batch sizes (default 64,256,1024; 64 with --quick)")
+_POOL = flags.DEFINE_integer(
+    "pool", None, "simulated segments batches are drawn from (default 256; 64 with --quick)")
+_DATA_PARALLEL = flags.DEFINE_integer(
+    "data_parallel", 2, "forced host devices for the data-parallel rows on a CPU (0: none)")
+_DEVICES = flags.DEFINE_integer(
+    "throughput_devices", None, "internal: only jaxfuse over this many devices (the "
+    "data-parallel subprocess)")
+cli.uses(cli.CONFIG, cli.REPEATS, cli.QUICK, cli.JSON, cli.TORCH_THREADS)
 
 
 def simulate_pool(config, size: int) -> tuple[schema.Drive, float]:
@@ -157,7 +168,7 @@ def bench_torch(config, pool, batches, repeats: int, device) -> list[dict]:
     return rows
 
 
-def data_parallel_subprocess(args, count: int) -> tuple[list[dict], dict]:
+def data_parallel_subprocess(batches, repeats: int, pool: int, count: int):
     """This script again with ``count`` forced host devices; its rows and environment."""
     env = dict(os.environ)
     env["XLA_FLAGS"] = (
@@ -165,45 +176,31 @@ def data_parallel_subprocess(args, count: int) -> tuple[list[dict], dict]:
     )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "rows.json"
-        command = [sys.executable, __file__, "--config", args.config, "--repeats",
-                   str(args.repeats), "--pool", str(args.pool), "--json", str(out),
-                   "--devices", str(count), "--batches", *map(str, args.batches)]
+        command = [sys.executable, __file__, *cli.config_args(), f"--repeats={repeats}",
+                   f"--pool={pool}", f"--json={out}", f"--throughput_devices={count}",
+                   f"--batches={','.join(map(str, batches))}"]
         subprocess.run(command, env=env, check=True)
         result = json.loads(out.read_text())
     return result["results"], {"data_parallel_xla_flags": env["XLA_FLAGS"]}
 
 
-def main():
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", default=common.DEFAULT_CONFIG,
-                        help="a config file (path[:argument], as train.py's --config)")
-    parser.add_argument("--batches", type=int, nargs="+", default=None,
-                        help="batch sizes (default 64 256 1024; 64 with --quick)")
-    parser.add_argument("--repeats", type=int, default=None,
-                        help="timed steps per row (default 3; 2 with --quick)")
-    parser.add_argument("--pool", type=int, default=None,
-                        help="simulated segments batches are drawn from (default 256; 64 quick)")
-    parser.add_argument("--quick", action="store_true", help="one batch size, fewer steps")
-    parser.add_argument("--json", default=None, help="write the results here")
-    parser.add_argument("--data-parallel", type=int, default=2,
-                        help="forced host devices for the data-parallel rows on a CPU (0: none)")
-    parser.add_argument("--torch-threads", type=int, default=os.cpu_count(),
-                        help="torch intra-op threads (default: every core)")
-    parser.add_argument("--devices", type=int, default=None,
-                        help="(internal) only jaxfuse over this many devices: the subprocess")
-    args = parser.parse_args()
-    args.batches = args.batches or ([64] if args.quick else [64, 256, 1024])
-    args.repeats = args.repeats or (2 if args.quick else 3)
-    args.pool = args.pool or (64 if args.quick else 256)
-    config = common.load_config(args.config)
-    pool, data_rate = simulate_pool(config, args.pool)
+def main(argv):
+    """Time the train steps (see the module doc) and print the table."""
+    del argv
+    quick = cli.QUICK.value
+    batches = [int(b) for b in _BATCHES.value] if _BATCHES.value else (
+        [64] if quick else [64, 256, 1024])
+    repeats = cli.value_or(cli.REPEATS, 2 if quick else 3)
+    pool_size = cli.value_or(_POOL, 64 if quick else 256)
+    config = cli.config_or("paper")
+    pool, data_rate = simulate_pool(config, pool_size)
 
-    if args.devices is not None:  # the data-parallel subprocess
-        if jax.device_count() < args.devices:
-            raise SystemExit(f"--devices {args.devices}: only {jax.device_count()} devices")
-        rows = bench_jaxfuse(config, pool, args.batches, args.repeats,
-                                jax.devices()[: args.devices])
-        common.write_json(args.json, {"results": rows}, indent=None)
+    if _DEVICES.value is not None:  # the data-parallel subprocess
+        if jax.device_count() < _DEVICES.value:
+            raise SystemExit(f"--throughput_devices {_DEVICES.value}: only "
+                             f"{jax.device_count()} devices")
+        rows = bench_jaxfuse(config, pool, batches, repeats, jax.devices()[: _DEVICES.value])
+        common.write_json(cli.JSON.value, {"results": rows}, indent=None)
         return
 
     torch_device = None
@@ -211,29 +208,30 @@ def main():
         import torch
         import torch_reference as tr
 
-        torch.set_num_threads(args.torch_threads)
+        torch.set_num_threads(cli.value_or(cli.TORCH_THREADS, os.cpu_count()))
         torch_device = tr.default_device()
     env = common.environment(torch_device)
     print(json.dumps(env))
-    print(f"simulator: {data_rate:.1f} segments/s ({args.pool} train_short segments)")
+    print(f"simulator: {data_rate:.1f} segments/s ({pool_size} train_short segments)")
 
     print("jaxfuse, one device:")
-    rows = bench_jaxfuse(config, pool, args.batches, args.repeats, jax.devices()[:1])
+    rows = bench_jaxfuse(config, pool, batches, repeats, jax.devices()[:1])
     gather_rate = max(rows, key=lambda r: r["batch"])["gather_segments_per_s"]
     if jax.device_count() > 1:
         print(f"jaxfuse, data parallel over {jax.device_count()} devices:")
-        rows += bench_jaxfuse(config, pool, args.batches, args.repeats, jax.devices())
-    elif jax.default_backend() == "cpu" and args.data_parallel > 1:
-        print(f"jaxfuse, data parallel over {args.data_parallel} forced host devices "
+        rows += bench_jaxfuse(config, pool, batches, repeats, jax.devices())
+    elif jax.default_backend() == "cpu" and _DATA_PARALLEL.value > 1:
+        print(f"jaxfuse, data parallel over {_DATA_PARALLEL.value} forced host devices "
               f"(subprocess):")
-        parallel_rows, extra = data_parallel_subprocess(args, args.data_parallel)
+        parallel_rows, extra = data_parallel_subprocess(batches, repeats, pool_size,
+                                                        _DATA_PARALLEL.value)
         rows += parallel_rows
         env |= extra
     else:
         print("jaxfuse, data parallel: skipped (one device)")
     if TORCH_AVAILABLE:
         print(f"torch, {torch_device}, {torch.get_num_threads()} threads:")
-        rows += bench_torch(config, pool, args.batches, args.repeats, torch_device)
+        rows += bench_torch(config, pool, batches, repeats, torch_device)
     else:
         print("torch: not installed, rows skipped (pip install -e '.[torch]')")
 
@@ -252,11 +250,11 @@ def main():
               for r in rows if r["impl"] == "torch" and r["batch"] in jax_single}
     for batch, ratio in ratios.items():
         print(f"torch : jaxfuse (one device) segments/s at batch {batch}: {ratio:.2f}")
-    common.write_json(args.json, {
+    common.write_json(cli.JSON.value, {
         **env, "results": rows, "data_segments_per_s": data_rate,
         "data_gather_segments_per_s": gather_rate, "frames_per_segment": frames,
         "torch_to_jaxfuse_segments_per_s": ratios})
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -71,6 +71,9 @@ def get_train_config() -> ml_collections.ConfigDict:
     t.checkpoint_every = 100
     t.keep_checkpoints = 3
     t.validation_segments = 32
+    # A trained model to start from (fine-tuning): a checkpoint folder or the name of
+    # shipped weights ("default"); its model config replaces config.model. "": scratch.
+    t.init = ""
     return t
 
 
@@ -105,6 +108,23 @@ def get_baselines_config() -> ml_collections.ConfigDict:
     return b
 
 
+def get_logs_config() -> ml_collections.ConfigDict:
+    """Recorded drives to train and test on (jaxfuse.training_data, jaxfuse.io.segments)."""
+    lc = ml_collections.ConfigDict()
+    # Open-format log folders or comma2k19 segment/route folders (or folders of them).
+    lc.train = ()
+    lc.test = ()  # held out: evaluated beside the simulator's test set as split "logs"
+    # Share of each stage's segments that are simulated when logs are given: enough of
+    # the receiver and car mixture to keep what the simulator taught (0: logs only).
+    lc.sim_share = 0.25
+    lc.overlap = 0.5  # share of a window that the next one repeats
+    lc.validation_fraction = 0.2  # of the drives, held out whole
+    # At most this many segments per stage for fitting the tuned EKF and Agrobot (they
+    # sample minibatches from these; memory stays bounded for long logs).
+    lc.baseline_segments = 2048
+    return lc
+
+
 def get_config() -> ml_collections.ConfigDict:
     config = ml_collections.ConfigDict()
     config.seed = 0
@@ -113,6 +133,7 @@ def get_config() -> ml_collections.ConfigDict:
     config.train = get_train_config()
     config.augment = get_augment_config()
     config.baselines = get_baselines_config()
+    config.logs = get_logs_config()
     from jaxfuse.sim.config import get_data_config
 
     config.data = get_data_config("default")

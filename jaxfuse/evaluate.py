@@ -2,7 +2,7 @@
 
     python -m jaxfuse.evaluate --checkpoint WORKDIR/best [--config configs/default.py]
         --out DIR [--ekf_params PATH] [--agrobot DIR]
-        [--comma2k19 SEGMENT_DIR] [--drive LOG_DIR]
+        [--comma2k19 SEGMENT_DIR | --drive LOG_DIR | --logs LOG_DIR[,LOG_DIR...]]
 
 Every method (GNSS, EKF (paper), EKF (tuned), Agrobot and the learned filter at 5, 2.5 and
 1 Hz, the last two running the model trained at 5 Hz) runs on the 20 s test set and on the
@@ -27,7 +27,9 @@ whole drive (split ``comma2k19`` or ``drive``) and cut into 20 s windows each in
 from the truth (``comma2k19_20s`` / ``drive_20s``). Each fix carries its latency
 (``gnss.latency``: from the log's meta, or estimated by the reader), which the learned
 filter and the tuned EKF compensate. The simulator-trained model runs as it is, without
-fine-tuning.
+fine-tuning. With ``--logs`` (log folders, comma2k19 segments or folders of them, as
+``train.py --logs`` takes) every drive is cut into 20 s windows, evaluated together as
+split ``logs``.
 
 On the simulator's test split, which mixes receiver profiles, ``table.md`` and
 ``metrics.json`` (``test_by_receiver``) also break the errors down by profile; the profile
@@ -49,9 +51,10 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from absl import flags
 
+from jaxfuse import cli, metrics, schema
 from jaxfuse import filter as jf
-from jaxfuse import metrics, schema
 from jaxfuse.baselines import Method, agrobot, ekf, gnss, run_method
 from jaxfuse.baselines.prepare import AGROBOT_DIR, EKF_FILE
 
@@ -245,15 +248,20 @@ def write_report(all_metrics, all_results, out_dir: Path, trip_name: str | None 
 
 
 def evaluate_and_report(config, model, params, out_dir: Path, cache_dir: Path,
-                        ekf_params_path: Path, agrobot_dir: Path):
+                        ekf_params_path: Path, agrobot_dir: Path,
+                        logs: schema.Drive | None = None):
     """The simulator's test set and trip: Table II, the per-receiver table, metrics.json
     and the figures. The baselines are read from ``ekf_params_path`` and ``agrobot_dir``
-    (fitted by :func:`jaxfuse.baselines.prepare.prepare_baselines`)."""
+    (fitted by :func:`jaxfuse.baselines.prepare.prepare_baselines`). ``logs`` (held-out
+    recorded drives cut into segments, :func:`jaxfuse.training_data.test_windows`) is
+    evaluated beside them as split ``logs``."""
     from jaxfuse.sim import datasets
 
     start = time.perf_counter()
     data = {split: datasets.load_or_generate(config.data, split, str(cache_dir))
             for split in ("test", "trip")}
+    if logs is not None:
+        data["logs"] = logs
     all_metrics, all_results = evaluate(model, params, ekf_params_path, agrobot_dir, data)
     by_receiver = metrics_by_group(all_results["test"],
                                    datasets.segment_receivers(config.data, "test"))
@@ -285,62 +293,70 @@ def evaluate_real_drive(config, model, params, drive: schema.Drive, name: str, o
     return all_metrics
 
 
+def evaluate_logs(model, params, segments: schema.Drive, out_dir: Path,
+                  ekf_params_path: Path, agrobot_dir: Path):
+    """Held-out recorded drives cut into 20 s windows
+    (:func:`jaxfuse.training_data.test_windows`): Table II's split ``logs`` alone."""
+    start = time.perf_counter()
+    all_metrics, all_results = evaluate(model, params, ekf_params_path, agrobot_dir,
+                                        {"logs": segments})
+    table = write_report(all_metrics, all_results, Path(out_dir), trip_name=None)
+    print(table)
+    print(f"Report written to {out_dir} in {time.perf_counter() - start:.0f} s.")
+    return all_metrics
+
+
 def _workdir_of(checkpoint: Path) -> Path:
     return checkpoint.parent if checkpoint.name in ("best", "checkpoints") else checkpoint
 
 
-def main(argv):
-    del argv
-    from absl import logging
+_COMMA2K19 = flags.DEFINE_string("comma2k19", None, "a comma2k19 segment folder to evaluate on")
+_DRIVE = flags.DEFINE_string("drive", None, "a log folder in the open format to evaluate on")
+cli.uses(cli.CONFIG, cli.CHECKPOINT, cli.OUT, cli.EKF_PARAMS, cli.AGROBOT, cli.LOGS)
 
+
+def main(argv):
+    """Evaluate ``--checkpoint`` into ``--out`` (see the module doc)."""
+    del argv
     from configs import default
     from jaxfuse import training
 
-    logging.set_verbosity(logging.WARNING)  # Orbax logs every restore at INFO
-
-    config = FLAGS.config
+    cli.require(cli.CHECKPOINT, cli.OUT)
+    config = cli.config_or("default")
     training.check_config(config, default.get_config())
-    checkpoint = Path(FLAGS.checkpoint).absolute()
+    checkpoint = Path(cli.CHECKPOINT.value).absolute()
     workdir = _workdir_of(checkpoint)
     # The model comes from the checkpoint; an explicit --config must agree with it.
-    model, params = training.restore_params(
-        checkpoint, config if FLAGS["config"].present else None, set_aside=False)
+    model, params = training.restore_params(checkpoint, cli.CONFIG.value, set_aside=False)
     baselines_dir = workdir / "baselines"
-    ekf_path = Path(FLAGS.ekf_params) if FLAGS.ekf_params else baselines_dir / EKF_FILE
-    agrobot_dir = Path(FLAGS.agrobot) if FLAGS.agrobot else baselines_dir / AGROBOT_DIR
+    ekf_path = Path(cli.value_or(cli.EKF_PARAMS, baselines_dir / EKF_FILE))
+    agrobot_dir = Path(cli.value_or(cli.AGROBOT, baselines_dir / AGROBOT_DIR))
     for path in (ekf_path, agrobot_dir):
         if not path.exists():
             raise FileNotFoundError(
                 f"{path}: no fitted baseline; the main job (train.py) fits them into "
                 f"WORKDIR/baselines, or pass --ekf_params and --agrobot")
-    if FLAGS.comma2k19 or FLAGS.drive:
+    out = Path(cli.OUT.value)
+    if cli.LOGS.value:
+        from jaxfuse import training_data  # the log readers, only when logs are asked for
+
+        config.logs.test = tuple(cli.LOGS.value)
+        segments, _ = training_data.test_windows(config, workdir / "log_cache")
+        evaluate_logs(model, params, segments, out, ekf_path, agrobot_dir)
+        return
+    if _COMMA2K19.value or _DRIVE.value:
         from jaxfuse import io  # the readers, only when a real log is asked for
 
-        if FLAGS.comma2k19:
-            drive, name = io.read_comma2k19_segment(FLAGS.comma2k19, gnss_rate=5.0).drive, (
+        if _COMMA2K19.value:
+            drive, name = io.read_comma2k19_segment(_COMMA2K19.value, gnss_rate=5.0).drive, (
                 "comma2k19")
         else:
-            drive, name = io.read_drive(FLAGS.drive), "drive"
-        evaluate_real_drive(config, model, params, drive, name, Path(FLAGS.out), ekf_path,
-                            agrobot_dir)
+            drive, name = io.read_drive(_DRIVE.value), "drive"
+        evaluate_real_drive(config, model, params, drive, name, out, ekf_path, agrobot_dir)
         return
-    evaluate_and_report(config, model, params, Path(FLAGS.out), workdir / "data_cache",
-                        ekf_path, agrobot_dir)
+    evaluate_and_report(config, model, params, out, workdir / "data_cache", ekf_path,
+                        agrobot_dir)
 
 
 if __name__ == "__main__":
-    from absl import app, flags
-    from ml_collections import config_flags
-
-    FLAGS = flags.FLAGS
-    config_flags.DEFINE_config_file(
-        "config", str(Path(__file__).parents[1] / "configs" / "default.py"), "Configuration."
-    )
-    flags.DEFINE_string("checkpoint", None, "WORKDIR/best or WORKDIR/checkpoints")
-    flags.DEFINE_string("out", None, "report folder")
-    flags.DEFINE_string("ekf_params", None, "tuned EKF JSON (default: WORKDIR/baselines)")
-    flags.DEFINE_string("agrobot", None, "Agrobot folder (default: WORKDIR/baselines)")
-    flags.DEFINE_string("comma2k19", None, "a comma2k19 segment folder to evaluate on")
-    flags.DEFINE_string("drive", None, "a log folder in the open format to evaluate on")
-    flags.mark_flags_as_required(["checkpoint", "out"])
-    app.run(main)
+    cli.run(main)

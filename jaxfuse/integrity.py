@@ -13,6 +13,7 @@ import json
 import os
 import tempfile
 from collections.abc import Callable
+from pathlib import Path
 from typing import IO
 
 import jax
@@ -50,6 +51,17 @@ def tree_digest(tree) -> str:
         array = np.ascontiguousarray(np.asarray(leaf))
         sha.update(f"{array.dtype.str}{array.shape}".encode())
         sha.update(array.tobytes())
+    return sha.hexdigest()
+
+
+def sources_digest(root: str | os.PathLike, patterns: tuple[str, ...]) -> str:
+    """SHA-256 of the files under ``root`` matching glob ``patterns``: their paths relative
+    to ``root`` and their bytes, in sorted order (a cache key for code that makes data)."""
+    root = Path(root)
+    sha = hashlib.sha256()
+    for path in sorted({p for pattern in patterns for p in root.glob(pattern)}):
+        sha.update(path.relative_to(root).as_posix().encode() + b"\0")
+        sha.update(path.read_bytes() + b"\0")
     return sha.hexdigest()
 
 

@@ -2,8 +2,8 @@
 
 Flax ``linen`` rather than ``nnx``: the filter calls the networks inside ``lax.scan`` and
 ``vmap`` from plain functions, which is linen's model of pure ``apply(params, ...)``, and
-``nnx.jit``'s per-call overhead was several times linen's under ``jax.jit`` in a
-prototype. The modules hold the networks only; the recurrence, the physics
+``nnx.jit`` adds a per-call overhead that linen under ``jax.jit`` does not. The modules
+hold the networks only; the recurrence, the physics
 and the losses are plain functions elsewhere (:mod:`jaxfuse.filter`, :mod:`jaxfuse.physics`,
 :mod:`jaxfuse.losses`).
 
@@ -36,10 +36,9 @@ class ByteDropout(nn.Module):
     """Inverted dropout drawing one random byte per activation, four from each 32-bit
     word of the key's generator.
 
-    Dropout's random numbers dominated a training step on a CPU (``jax.random.bernoulli``
-    draws a 32-bit word per activation: more than half of a step at paper sizes); a byte
-    each makes them four times fewer. The rate is
-    rounded to a multiple of 1/256 (0.1 -> 26/256 = 0.1016).
+    Dropout's random numbers are a large share of a training step on a CPU
+    (``jax.random.bernoulli`` draws a 32-bit word per activation); a byte each makes them
+    four times fewer. The rate is rounded to a multiple of 1/256 (0.1 -> 26/256 = 0.1016).
 
     Attributes:
       rate: the probability of dropping an activation.

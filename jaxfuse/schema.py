@@ -466,6 +466,28 @@ def stack_drives(drives: list[Drive]) -> Drive:
     return jax.tree.map(lambda *xs: np.stack(xs), *drives)
 
 
+def drive_arrays(drive: Drive) -> dict[str, np.ndarray]:
+    """A drive's arrays by dotted name (``frames.imu``, ``gnss.z``, ``truth``, ...), for
+    files that store a drive; :func:`drive_from_arrays` inverts it."""
+    out = {}
+    for name, value in drive._asdict().items():
+        if isinstance(value, tuple):
+            out.update({f"{name}.{k}": v for k, v in value._asdict().items()})
+        else:
+            out[name] = value
+    return out
+
+
+def drive_from_arrays(arrays) -> Drive:
+    """The drive whose :func:`drive_arrays` are ``arrays`` (a mapping by dotted name)."""
+    def group(cls, prefix):
+        return cls(**{k: arrays[f"{prefix}.{k}"] for k in cls._fields})
+
+    return Drive(frames=group(SensorFrames, "frames"), gnss=group(GnssEpochs, "gnss"),
+                 truth=arrays["truth"], initial_state=arrays["initial_state"],
+                 environment=arrays["environment"])
+
+
 class InputWarning(UserWarning):
     """Input data that was usable after a documented repair (see "Validation")."""
 
@@ -533,8 +555,8 @@ def validate_inputs(frames: SensorFrames, gnss: GnssEpochs) -> tuple[SensorFrame
     Works on any leading shape (frames ``[..., T, C]`` or ``[..., N, R, C]``). Traced
     values (inside a caller's ``jit``) are returned unchecked: shapes are checked at trace
     time by :func:`check_cycles`, and the filters stay finite on any GNSS values. A few
-    vectorised comparisons decide that good input is good (tens of microseconds per
-    streaming cycle); only bad input is searched for its first offending element.
+    vectorised comparisons decide that good input is good; only bad input is searched
+    for its first offending element.
 
     Raises:
       ValueError: naming the field and channel, the index, what was expected and the

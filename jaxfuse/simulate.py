@@ -2,49 +2,49 @@
 
 Usage::
 
-  python -m jaxfuse.simulate --config configs/default.py --split test \
-      [--out DIR] [--summary-json PATH] [--plot PATH]
+  python -m jaxfuse.simulate --split test [--config configs/default.py] \
+      [--out DIR] [--summary_json PATH] [--plot PATH]
+  python -m jaxfuse.simulate --write_logs DIR --receiver l1l5_module --drives 20 \
+      --duration_s 600 [--seed 2026] [--config configs/default.py]
 
-``--config`` is a Python file defining ``get_config()`` (its ``.data`` field, or the
-returned object itself if it has no ``.data``, is the data config) or one of the scale
-names ``tiny``, ``default``, ``paper``. With ``--out`` the split is cached there (see
+``--config`` is a config file defining ``get_config()``: its ``.data`` field, or the
+returned object itself if it has no ``.data``, is the data config (default: the packaged
+``configs/default.py``). With ``--out`` the split is cached there (see
 :func:`jaxfuse.sim.datasets.load_or_generate`) and ``summary.json`` and ``drive.png`` are
 written beside it; without it the split is generated in chunks and only summarised. The
 summary breaks the GNSS statistics down per environment, solution type and receiver
 profile.
+
+``--write_logs`` writes whole simulated drives of one receiver profile, truth included, as
+open-format logs ``DIR/drive_NNN`` (:func:`jaxfuse.sim.datasets.write_logs`): data to try
+``train.py --logs`` on, for example of the receiver that training holds out. ``--seed``
+(default 1 + the config's) keeps them apart from the simulator's own splits.
 """
 
 from __future__ import annotations
 
-import argparse
-import importlib.util
 import json
 import os
-import sys
 import time
 
-import ml_collections
 import numpy as np
+from absl import flags
 
-from jaxfuse import schema
+from jaxfuse import cli, schema
 from jaxfuse.schema import Environment
-from jaxfuse.sim import config as sim_config
 from jaxfuse.sim import datasets, summary
 
+_SUMMARY_JSON = flags.DEFINE_string("summary_json", None, "write the summary JSON here")
+_PLOT = flags.DEFINE_string("plot", None, "write a PNG of one drive here")
+_WRITE_LOGS = flags.DEFINE_string("write_logs", None, "write simulated drives as open-format "
+                                  "logs into this folder instead of a split")
+_RECEIVER = flags.DEFINE_string("receiver", None, "the receiver profile of --write_logs")
+_DRIVES = flags.DEFINE_integer("drives", 10, "how many drives --write_logs writes")
+_DURATION_S = flags.DEFINE_float("duration_s", 600.0, "length of each drive --write_logs "
+                                 "writes, s")
+cli.uses(cli.CONFIG, cli.SPLIT, cli.OUT, cli.SEED)
+
 _CHUNK = 256  # segments generated at once when not caching
-
-
-def load_data_config(spec: str) -> ml_collections.ConfigDict:
-    """The data config named by a scale or found in a config file's ``get_config()``."""
-    if spec in ("tiny", "default", "paper"):
-        return sim_config.get_data_config(spec)
-    module_spec = importlib.util.spec_from_file_location("_jaxfuse_config", spec)
-    if module_spec is None or module_spec.loader is None:
-        raise ValueError(f"--config: cannot load {spec!r}")
-    module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
-    cfg = module.get_config()
-    return cfg.data if "data" in cfg else cfg
 
 
 def plot_drive(drive: schema.Drive, index: int, path: str, title: str) -> None:
@@ -101,43 +101,47 @@ def plot_drive(drive: schema.Drive, index: int, path: str, title: str) -> None:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--config", required=True, help="config file or tiny/default/paper")
-    parser.add_argument("--split", required=True, choices=sim_config.SPLITS)
-    parser.add_argument("--out", help="cache the split here, with summary.json, drive.png")
-    parser.add_argument("--summary-json", help="write the summary JSON here")
-    parser.add_argument("--plot", help="write a PNG of one drive here")
-    args = parser.parse_args(argv)
-    cfg = load_data_config(args.config)
+def main(argv):
+    """Generate (or load) ``--split``, print and write its summary, plot one drive."""
+    del argv
+    config = cli.config_or("default")
+    cfg = config.data if "data" in config else config
+    if _WRITE_LOGS.value:
+        cli.require(_RECEIVER)
+        logs_cfg = datasets.drives_config(cfg, _RECEIVER.value, _DRIVES.value,
+                                          _DURATION_S.value, cli.value_or(cli.SEED, cfg.seed + 1))
+        folders = datasets.write_logs(logs_cfg, _WRITE_LOGS.value)
+        print(f"wrote {len(folders)} drives of {_RECEIVER.value} into {_WRITE_LOGS.value}")
+        return
+    cli.require(cli.SPLIT)
+    split, out = cli.SPLIT.value, cli.OUT.value
     start = time.perf_counter()
-    if args.out:
-        drive = datasets.load_or_generate(cfg, args.split, args.out)
+    if out:
+        drive = datasets.load_or_generate(cfg, split, out)
         chunks = [drive]
     else:
-        total = cfg[args.split].num_segments
+        total = cfg[split].num_segments
         chunks = (
-            datasets.generate_split(cfg, args.split, s, min(_CHUNK, total - s))
+            datasets.generate_split(cfg, split, s, min(_CHUNK, total - s))
             for s in range(0, total, _CHUNK)
         )
     first: list[schema.Drive] = []
-    receivers = datasets.segment_receivers(cfg, args.split)
+    receivers = datasets.segment_receivers(cfg, split)
     result = summary.summarize(_keep_first(chunks, first), cfg, receivers)
     elapsed = time.perf_counter() - start
-    result["split"] = args.split
+    result["split"] = split
     result["generation_s"] = elapsed
-    print(f"split {args.split} (scale {cfg.get('scale', '?')}, seed {cfg.seed}), {elapsed:.1f} s")
+    print(f"split {split} (scale {cfg.get('scale', '?')}, seed {cfg.seed}), {elapsed:.1f} s")
     print(summary.format_table(result))
-    paths = [args.summary_json] + ([os.path.join(args.out, "summary.json")] if args.out else [])
+    paths = [_SUMMARY_JSON.value] + ([os.path.join(out, "summary.json")] if out else [])
     for path in filter(None, paths):
         with open(path, "w") as f:
             json.dump(result, f, indent=1)
-    plots = [args.plot] + ([os.path.join(args.out, "drive.png")] if args.out else [])
+    plots = [_PLOT.value] + ([os.path.join(out, "drive.png")] if out else [])
     # The first chunk's longest drive shows the most road.
     shown = int(np.argmax(np.sum(np.abs(first[0].truth[..., 2]) * first[0].frames.dt, axis=1)))
     for path in filter(None, plots):
-        plot_drive(first[0], shown, path, f"{args.split} segment {shown} (seed {cfg.seed})")
-    return 0
+        plot_drive(first[0], shown, path, f"{split} segment {shown} (seed {cfg.seed})")
 
 
 def _keep_first(chunks, store: list):
@@ -149,4 +153,4 @@ def _keep_first(chunks, store: list):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main)

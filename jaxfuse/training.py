@@ -41,8 +41,10 @@ import orbax.checkpoint as ocp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from tqdm import tqdm
 
-from jaxfuse import augment, integrity, losses, nets, schema
+from jaxfuse import augment, integrity, losses, nets, schema, training_data
 from jaxfuse import filter as jf
+from jaxfuse.batching import epoch_order
+from jaxfuse.training_data import TrainingData
 
 STAGES = (("short", "train_short", "short_epochs"), ("long", "train_long", "long_epochs"))
 
@@ -161,39 +163,6 @@ def plan_of(step: int, stage_steps: tuple[int, int], stage_epochs: tuple[int, in
     raise ValueError(f"step {step} is past the end of training")
 
 
-def epoch_order(seed: int, stage: int, epoch: int, num_segments: int) -> np.ndarray:
-    """The shuffled order of segments in an epoch: a pure function of its arguments."""
-    return np.random.default_rng([seed, stage, epoch]).permutation(num_segments)
-
-
-class TrainingData(NamedTuple):
-    """Segments in memory (numpy, leading axis) for the two stages, and validation."""
-
-    stages: tuple[schema.Drive, schema.Drive]
-    validation: schema.Drive
-
-
-def load_training_data(config: ml_collections.ConfigDict) -> TrainingData:
-    """Generate the training splits (deterministic from ``config.data.seed``).
-
-    The last ``config.train.validation_segments`` 20 s segments are held out for
-    validation (the test split is never seen in training).
-    """
-    from jaxfuse.sim import datasets
-
-    short = datasets.generate_split(config.data, "train_short")
-    long_ = datasets.generate_split(config.data, "train_long")
-    num_val = config.train.validation_segments
-    if num_val >= long_.truth.shape[0]:
-        raise ValueError(
-            f"config.train.validation_segments: expected fewer than the "
-            f"{long_.truth.shape[0]} train_long segments, got {num_val}"
-        )
-    train_long = jax.tree.map(lambda a: a[:-num_val], long_)
-    validation = jax.tree.map(lambda a: a[-num_val:], long_)
-    return TrainingData((short, train_long), validation)
-
-
 def check_config(config: ml_collections.ConfigDict, reference: ml_collections.ConfigDict,
                  where: str = "config") -> None:
     """Refuse a config whose keys or value types differ from ``reference`` (the default
@@ -239,17 +208,25 @@ def _same_kind(value, expected) -> bool:
 
 
 def validate_training_data(data: TrainingData) -> TrainingData:
-    """Each split through :func:`jaxfuse.schema.validate_drive`, and finite truth (the
-    losses compare with it everywhere)."""
-    named = [(f"data.stages[{i}]", d) for i, d in enumerate(data.stages)]
-    checked = []
-    for name, drive in [*named, ("data.validation", data.validation)]:
+    """Each in-memory split through :func:`jaxfuse.schema.validate_drive`, and finite
+    truth (the losses compare with it everywhere). Log windows were validated by their
+    reader and have complete truth by construction (:mod:`jaxfuse.io.segments`)."""
+    def check(name, drive):
         for field, values in (("truth", drive.truth), ("initial_state", drive.initial_state)):
             values = np.asarray(values)
             schema.refuse_first(f"{name}.{field}", ~np.isfinite(values), values,
                                 "finite values")
-        checked.append(schema.validate_drive(drive))
-    return TrainingData(tuple(checked[:2]), checked[2])
+        return schema.validate_drive(drive)
+
+    stages = []
+    for i, stage in enumerate(data.stages):
+        if isinstance(stage, schema.Drive):
+            stage = training_data.ArraySegments(check(f"data.stages[{i}]", stage))
+        elif isinstance(stage, training_data.ArraySegments):
+            stage = training_data.ArraySegments(check(f"data.stages[{i}]", stage.drive))
+        stages.append(stage)
+    return data._replace(stages=tuple(stages),
+                         validation=check("data.validation", data.validation))
 
 
 def _checkpoint_managers(workdir: Path, config):
@@ -448,6 +425,38 @@ class MetricsWriter:
         self._tb.close()
 
 
+def initial_model(init: str) -> tuple[ml_collections.ConfigDict, chex.ArrayTree]:
+    """The model config and parameters a fine-tuning starts from (``config.train.init``).
+
+    Args:
+      init: a checkpoint folder (``WORKDIR/best``, ``WORKDIR/checkpoints``, or a
+        ``WORKDIR`` holding ``best/``), the name of shipped weights (``"default"``, see
+        :mod:`jaxfuse.pretrained`) or a folder they were exported into.
+
+    Raises:
+      FileNotFoundError: nothing to start from there.
+    """
+    from jaxfuse import pretrained
+
+    if pretrained.is_export(init):
+        _, params = pretrained.load(init)
+        return pretrained.model_config(init), params
+    folder = Path(init)
+    if (folder / "best").is_dir():
+        folder = folder / "best"
+    if not folder.is_dir():
+        shipped = sorted(p.name for p in pretrained.DIRECTORY.iterdir()
+                         if pretrained.is_export(p))
+        raise FileNotFoundError(f"config.train.init: {init} is neither a checkpoint folder "
+                                f"nor shipped weights (names: {shipped})")
+    saved = checkpoint_model_config(folder)
+    if saved is None:
+        raise FileNotFoundError(f"config.train.init: {folder} holds no checkpoint that "
+                                f"carries its model config")
+    _, params = restore_params(folder, set_aside=False)
+    return saved, params
+
+
 def train(config: ml_collections.ConfigDict, workdir: str | Path, data: TrainingData | None = None,
           stop_after: int | None = None) -> tuple[nets.FusionModel, TrainState]:
     """Train (or resume) the learned filter; returns the model and the final state.
@@ -456,12 +465,23 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
       config: the full configuration (``configs/*.py``).
       workdir: where ``checkpoints/``, ``best/``, ``metrics.jsonl`` and ``tensorboard/``
         go; a run finding checkpoints there resumes from the latest.
-      data: training data (generated from ``config.data`` if None).
+      data: training data (default :func:`jaxfuse.training_data.load`: the simulator,
+        or ``config.logs.train``'s drives cached in ``WORKDIR/log_cache``).
       stop_after: stop after this global step (a resumable partial run, for tests).
+
+    With ``config.train.init`` the model config and the starting parameters are that
+    trained model's (:func:`initial_model`); the optimiser starts afresh. A run that
+    finds checkpoints in ``workdir`` resumes from them instead.
     """
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
-    data = validate_training_data(data or load_training_data(config))
+    init_params = None
+    if config.train.init:
+        model_config, init_params = initial_model(config.train.init)
+        config = config.copy_and_resolve_references()
+        config.model = model_config
+        print(f"Starting from {config.train.init} (its model config).")
+    data = validate_training_data(data or training_data.load(config, workdir / "log_cache"))
     tc = config.train
     mesh = data_mesh()
     if tc.batch_size % mesh.size:
@@ -469,18 +489,19 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
             f"config.train.batch_size: expected a multiple of the {mesh.size} devices, "
             f"got {tc.batch_size}"
         )
-    stage_steps = tuple(steps_per_epoch(d.truth.shape[0], tc.batch_size) for d in data.stages)
+    stage_steps = tuple(steps_per_epoch(len(d), tc.batch_size) for d in data.stages)
     stage_epochs = tuple(tc[key] for _, _, key in STAGES)
     if min(stage_steps) == 0:
         raise ValueError(
             f"config.train.batch_size: {tc.batch_size} is larger than a training split "
-            f"({[d.truth.shape[0] for d in data.stages]} segments)"
+            f"({[len(d) for d in data.stages]} segments)"
         )
     total_steps = sum(s * e for s, e in zip(stage_steps, stage_epochs, strict=True))
 
     model = nets.make_model(config.model)
     optimizer = make_optimizer(tc, total_steps)
-    params = jf.init_params(model, jax.random.key(config.seed))
+    params = (jf.init_params(model, jax.random.key(config.seed)) if init_params is None
+              else jax.tree.map(jnp.asarray, init_params))
     state = TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params))
     latest, best = _checkpoint_managers(workdir, config)
     found = _restore_verified(latest, ocp.args.StandardRestore(state), state, "state",
@@ -497,9 +518,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     eval_loss = make_eval_loss(model, config.loss)
     validation = shard_batch(data.validation, mesh)
     writer = MetricsWriter(workdir)
-    from jaxfuse.sim import datasets  # the same digest keys the simulated data's caches
-
-    data_digest = datasets.config_hash(config.data)
+    data_digest = data.digest
     end = total_steps if stop_after is None else min(stop_after, total_steps)
     first = int(state.step)
     bar = tqdm(total=total_steps, initial=first, desc="train", unit="step", dynamic_ncols=True)
@@ -509,11 +528,11 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
         if order_key != (plan.stage, plan.epoch):
             order_key = (plan.stage, plan.epoch)
             order = epoch_order(
-                config.seed, plan.stage, plan.epoch, data.stages[plan.stage].truth.shape[0]
+                config.seed, plan.stage, plan.epoch, len(data.stages[plan.stage])
             )
         rows = order[plan.batch * tc.batch_size : (plan.batch + 1) * tc.batch_size]
         segments = data.stages[plan.stage]
-        batch = shard_batch(jax.tree.map(lambda a, rows=rows: a[rows], segments), mesh)
+        batch = shard_batch(segments.take(rows), mesh)
         state, terms = train_step(state, batch)
         done = step + 1
         if done % tc.log_every == 0 or done == end:

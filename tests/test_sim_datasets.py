@@ -1,4 +1,4 @@
-"""Datasets: determinism, rates and shapes, selection, batches, cache, CLI."""
+"""Datasets: determinism, rates and shapes, selection, cache."""
 
 import json
 import os
@@ -106,18 +106,6 @@ def test_train_short_is_drawn_where_gnss_is_poor(cfg):
     assert poor["train_short"] > poor["train_long"] + 0.1 and 0.3 < poor["train_short"] < 0.8
 
 
-def test_batches_are_shuffled_resumable_and_cover_the_split(cfg):
-    idx = [datasets.batch_indices(cfg, "train_short", 2, 7, b) for b in range(8)]
-    epoch0 = np.concatenate(idx[:4])
-    np.testing.assert_array_equal(np.sort(epoch0), np.arange(8))
-    assert not np.array_equal(epoch0, np.concatenate(idx[4:]))  # a new order each epoch
-    it = datasets.batch_iterator(cfg, "train_short", 2, 7)
-    fresh = [next(it) for _ in range(3)]
-    resumed = next(datasets.batch_iterator(cfg, "train_short", 2, 7, start_batch=2))
-    assert _equal(fresh[2], resumed)
-    assert _equal(fresh[0], datasets.segments(cfg, "train_short", idx[0]))
-
-
 def test_cache_round_trip_and_invalidation(cfg, tmp_path):
     first = datasets.load_or_generate(cfg, "test", str(tmp_path))
     manifest = json.loads((tmp_path / "test.json").read_text())
@@ -157,30 +145,3 @@ def test_paper_scale_counts():
         paper.test.num_segments,
     ) == (10719, 18869, 1062)
     assert (paper.train_short.duration_s, paper.train_long.duration_s) == (5.0, 20.0)
-
-
-def test_simulate_cli_writes_summary_and_plot(tmp_path, capsys):
-    from jaxfuse import simulate
-
-    cfg_file = tmp_path / "cfg.py"
-    cfg_file.write_text(
-        "import ml_collections\n"
-        "from jaxfuse.sim.config import get_data_config\n"
-        "def get_config():\n"
-        "    c = ml_collections.ConfigDict()\n"
-        "    c.data = get_data_config('tiny')\n"
-        "    return c\n"
-    )
-    out_json, png = tmp_path / "s.json", tmp_path / "d.png"
-    args = ["--config", str(cfg_file), "--split", "test", "--summary-json", str(out_json)]
-    assert simulate.main([*args, "--plot", str(png), "--out", str(tmp_path / "cache")]) == 0
-    result = json.loads(out_json.read_text())
-    assert result["segments"] == 4 and result["hours"] > 0 and result["km"] > 0
-    keys = ("position_rmse_m", "position_p95_m", "reported_std_median_m", "share_of_time")
-    envs = result["environments"]
-    assert set(envs) >= {"open_sky", "urban_canyon", "dense_canopy", "tunnel", "overpass"}
-    assert all(set(keys) <= set(stats) for stats in envs.values())
-    assert sum(s["share_of_time"] for s in envs.values()) == pytest.approx(1.0)
-    assert any(s["position_rmse_m"] for s in envs.values())
-    assert png.read_bytes()[:4] == b"\x89PNG" and (tmp_path / "cache" / "test.npz").exists()
-    assert "urban_canyon" in capsys.readouterr().out

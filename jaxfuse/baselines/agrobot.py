@@ -40,12 +40,13 @@ Our cycle structure
   so no sign), and the heading is only a NaN-free placeholder: Agrobot estimates none
   (``Method.has_heading = False``; metrics report it as None).
 
-Training: ``python -m jaxfuse.baselines.agrobot --config configs/default.py --out DIR``
-trains on windows of the train_short and train_long splits (Adam, MSE) and saves the
+Training: ``python -m jaxfuse.baselines.agrobot --out DIR [--config configs/default.py]``
+trains on windows of the train_short and train_long splits (Adam, MSE, minibatches in
+shuffled epochs: :func:`jaxfuse.batching.minibatch`) and saves the
 parameters as msgpack (``flax.serialization``, behind a SHA-256 header, written
 atomically; :func:`load` raises :class:`jaxfuse.integrity.DamagedFileError` on a damaged
 file) in ``DIR/agrobot_params.msgpack`` with a JSON log beside it. Training is CPU-sized
-by default (a few minutes; the paper's code trained 3000 epochs).
+by default (the paper's code trained 3000 epochs).
 """
 
 from __future__ import annotations
@@ -63,9 +64,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from absl import flags
 from flax import serialization
 
-from jaxfuse import integrity, schema
+from jaxfuse import batching, cli, integrity, schema
 from jaxfuse.baselines import Method, ekf, load_split
 
 WINDOW = 100  # frames per network input (1 s at 100 Hz)
@@ -80,6 +82,7 @@ FIELD_UT = 30.0  # horizontal geomagnetic field, uT (20-50 on Earth)
 PHYSICS_SCALE = 1e4
 PARAMS_FILE = "agrobot_params.msgpack"
 LOG_FILE = "agrobot_train.json"
+_SUBSET_STREAM, _BATCH_STREAM = 0, 1  # jaxfuse.batching streams: the windows kept, batches
 
 # Per-channel sensor variances of the code's Q (accel, gyro with the ARW / bias
 # instability terms per axis, magnetometer 0.36 uT^2, physics = 3 x accel).
@@ -377,14 +380,14 @@ def training_windows(drives: Sequence[schema.Drive], max_windows: int, seed: int
         inputs.append(windows[full])
         targets.append(velocity[full])
     inputs, targets = np.concatenate(inputs), np.concatenate(targets)
-    keep = np.random.default_rng(seed).permutation(len(inputs))[:max_windows]
+    keep = batching.epoch_order(seed, _SUBSET_STREAM, 0, len(inputs))[:max_windows]
     return inputs[keep], targets[keep]
 
 
 def train(
     inputs: np.ndarray, targets: np.ndarray, settings: TrainSettings, log_every: int = 100
 ) -> tuple[chex.ArrayTree, list[tuple[int, float]]]:
-    """Fit the TCN with Adam on MSE (both heads), seeded minibatches.
+    """Fit the TCN with Adam on MSE (both heads), minibatches in seeded shuffled epochs.
 
     Args:
       inputs: ``[W, 100, 10]`` windows.
@@ -408,10 +411,10 @@ def train(
         updates, opt_state = optimizer.update(grads, opt_state, variables)
         return optax.apply_updates(variables, updates), opt_state, loss
 
-    order = np.random.default_rng(settings.seed)
     history, running = [], []
     for i in range(1, settings.steps + 1):
-        batch = order.integers(0, len(inputs), settings.batch_size)
+        batch = batching.minibatch(settings.seed, _BATCH_STREAM, i - 1, len(inputs),
+                                   settings.batch_size)
         variables, opt_state, loss = step(variables, opt_state, inputs[batch], targets[batch])
         running.append(float(loss))
         if i % log_every == 0 or i == settings.steps:
@@ -450,19 +453,32 @@ def load(directory: str | os.PathLike) -> chex.ArrayTree:
     return params
 
 
+_MAX_WINDOWS = flags.DEFINE_integer(
+    "max_windows", None, "training windows (default: config.baselines.agrobot_max_windows)")
+cli.uses(cli.CONFIG, cli.OUT, cli.CACHE_DIR, cli.SEGMENTS, cli.STEPS, cli.BATCH_SIZE,
+         cli.LEARNING_RATE, cli.SEED)
+
+
 def main(argv):
-    """Train Agrobot on the training splits of ``--config`` and save it in ``--out``."""
+    """Train Agrobot on the training splits of ``--config`` and save it in ``--out``.
+
+    Defaults: ``--steps`` and ``--max_windows`` from ``config.baselines``, ``--seed``
+    ``config.seed`` (as the main job trains), the rest :class:`TrainSettings`';
+    ``--segments``: all.
+    """
     del argv
-    config = FLAGS.config
+    cli.require(cli.OUT)
+    config = cli.config_or("default")
+    default = TrainSettings()
     settings = TrainSettings(
-        steps=FLAGS.steps or config.baselines.agrobot_steps,
-        batch_size=FLAGS.batch_size,
-        learning_rate=FLAGS.learning_rate,
-        max_windows=FLAGS.max_windows or config.baselines.agrobot_max_windows,
-        seed=FLAGS.seed,
+        steps=cli.value_or(cli.STEPS, config.baselines.agrobot_steps),
+        batch_size=cli.value_or(cli.BATCH_SIZE, default.batch_size),
+        learning_rate=cli.value_or(cli.LEARNING_RATE, default.learning_rate),
+        max_windows=cli.value_or(_MAX_WINDOWS, config.baselines.agrobot_max_windows),
+        seed=cli.value_or(cli.SEED, config.seed),
     )
     start = time.time()
-    drives = [load_split(config.data, split, FLAGS.cache_dir, FLAGS.segments)
+    drives = [load_split(config.data, split, cli.CACHE_DIR.value, cli.SEGMENTS.value)
               for split in ("train_short", "train_long")]
     inputs, targets = training_windows(drives, settings.max_windows, settings.seed)
     print(f"{len(inputs)} windows in {time.time() - start:.0f} s", flush=True)
@@ -471,23 +487,9 @@ def main(argv):
         print(f"step {step_:5d}  mse {loss:.4f}")
     log = {"settings": settings._asdict(), "loss": history, "wall_s": time.time() - start,
            "num_windows": len(inputs)}
-    save(params, FLAGS.out, log)
-    print(f"saved {FLAGS.out}/{PARAMS_FILE} after {log['wall_s']:.0f} s")
+    save(params, cli.OUT.value, log)
+    print(f"saved {cli.OUT.value}/{PARAMS_FILE} after {log['wall_s']:.0f} s")
 
 
 if __name__ == "__main__":
-    from absl import app, flags
-    from ml_collections import config_flags
-
-    FLAGS = flags.FLAGS
-    config_flags.DEFINE_config_file("config", None, "configs/default.py", lock_config=True)
-    flags.DEFINE_string("out", None, "output directory")
-    flags.DEFINE_string("cache_dir", "data_cache", "dataset cache")
-    flags.DEFINE_integer("segments", None, "segments per split (None: all)")
-    flags.DEFINE_integer("steps", None, "steps (default: config.baselines.agrobot_steps)")
-    flags.DEFINE_integer("batch_size", TrainSettings().batch_size, "batch size")
-    flags.DEFINE_float("learning_rate", TrainSettings().learning_rate, "Adam learning rate")
-    flags.DEFINE_integer("max_windows", None, "windows (default: config.baselines)")
-    flags.DEFINE_integer("seed", TrainSettings().seed, "seed")
-    flags.mark_flags_as_required(["config", "out"])
-    app.run(main)
+    cli.run(main)

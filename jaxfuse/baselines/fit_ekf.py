@@ -1,6 +1,6 @@
 """Fit the tuned EKF's noise parameters by gradient descent on the training split.
 
-``python -m jaxfuse.baselines.fit_ekf --config configs/default.py --out PATH.json``
+``python -m jaxfuse.baselines.fit_ekf --out PATH.json [--config configs/default.py]``
 
 The EKF is differentiable JAX, so its noise parameters are fitted like a network: Adam
 (optax, cosine-decayed rate) on the learned model's absolute loss (``eq:loss_abs``,
@@ -12,15 +12,16 @@ std (for receivers reporting none), the chassis-speed stand-in's std, the floor 
 inflation per solution type (UNKNOWN included), and the adaptive noise estimate's time
 constant, prior weight and floor (receivers reporting no std); the gate thresholds
 (chi-square(1) 99.9 %), the switches and the initial covariance stay fixed. Minibatches
-alternate between the train_long and train_short splits and are drawn from a seeded
-generator, so the fit is reproducible from the command. The result is JSON
-(:func:`ekf.save_params`) with the loss history in its metadata.
+alternate between the train_long and train_short splits, each drawn in shuffled epochs
+(:func:`jaxfuse.batching.minibatch`), so the fit is reproducible from the command. The
+result is JSON (:func:`ekf.save_params`) with the loss history in its metadata.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -28,8 +29,9 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import optax
+from absl import flags
 
-from jaxfuse import losses, schema
+from jaxfuse import batching, cli, losses, schema, training_data
 from jaxfuse.baselines import ekf, load_split
 
 FITTED = ("log_process_std", "log_fallback_std", "log_floor", "log_inflation",
@@ -38,7 +40,7 @@ FITTED = ("log_process_std", "log_fallback_std", "log_floor", "log_inflation",
 
 
 class FitSettings(NamedTuple):
-    """Fitting settings (CPU-sized: about a minute per hundred steps on 2 cores)."""
+    """Fitting settings (CPU-sized)."""
 
     steps: int = 150
     batch_size: int = 32
@@ -105,12 +107,12 @@ def fit(
         updates, opt_state = optimizer.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, value
 
-    rng = np.random.default_rng(settings.seed)
     history, running = [], []
     for i in range(1, settings.steps + 1):
-        drive = drives[(i - 1) % len(drives)]
-        num_segments = drive.initial_state.shape[0]
-        pick = rng.choice(num_segments, min(settings.batch_size, num_segments), replace=False)
+        which, visit = (i - 1) % len(drives), (i - 1) // len(drives)
+        drive = drives[which]
+        pick = batching.minibatch(settings.seed, which, visit, drive.initial_state.shape[0],
+                                  settings.batch_size)
         batch = jax.tree.map(lambda a, pick=pick: jnp.asarray(a[pick]), drive)
         params, opt_state, value = step(params, opt_state, batch)
         running.append(float(value))
@@ -120,19 +122,39 @@ def fit(
     return params, history
 
 
+_GATE_SOFTNESS = flags.DEFINE_float(
+    "gate_softness", None, f"soft-gate temperature (default {FitSettings().gate_softness})")
+cli.uses(cli.CONFIG, cli.OUT, cli.CACHE_DIR, cli.SEGMENTS, cli.STEPS, cli.BATCH_SIZE,
+         cli.LEARNING_RATE, cli.SEED, cli.LOGS)
+
+
 def main(argv):
-    """Fit on the training splits of ``--config`` and write ``--out``."""
+    """Fit on the training splits of ``--config`` and write ``--out``; with ``--logs``, on
+    the segments ``train.py --logs`` trains the learned filter on (the same windows and
+    simulator share, :func:`jaxfuse.training_data.baseline_drives`; the drives are cached
+    in ``CACHE_DIR/logs``).
+
+    Defaults: ``--steps`` ``config.baselines.ekf_fit_steps``, ``--seed`` ``config.seed``
+    (as the main job fits), the rest :class:`FitSettings`'; ``--segments``: all.
+    """
     del argv
-    config = FLAGS.config
+    cli.require(cli.OUT)
+    config = cli.config_or("default")
+    default = FitSettings()
     settings = FitSettings(
-        steps=FLAGS.steps or config.baselines.ekf_fit_steps,
-        batch_size=FLAGS.batch_size,
-        learning_rate=FLAGS.learning_rate,
-        gate_softness=FLAGS.gate_softness, seed=FLAGS.seed,
+        steps=cli.value_or(cli.STEPS, config.baselines.ekf_fit_steps),
+        batch_size=cli.value_or(cli.BATCH_SIZE, default.batch_size),
+        learning_rate=cli.value_or(cli.LEARNING_RATE, default.learning_rate),
+        gate_softness=cli.value_or(_GATE_SOFTNESS, default.gate_softness),
+        seed=cli.value_or(cli.SEED, config.seed),
     )
     start = time.time()
-    drives = [load_split(config.data, split, FLAGS.cache_dir, FLAGS.segments)
-              for split in ("train_long", "train_short")]
+    if cli.LOGS.value:
+        config.logs.train = tuple(cli.LOGS.value)
+        drives = training_data.baseline_drives(config, Path(cli.CACHE_DIR.value) / "logs")
+    else:
+        drives = [load_split(config.data, split, cli.CACHE_DIR.value, cli.SEGMENTS.value)
+                  for split in ("train_long", "train_short")]
     params, history = fit(drives, config.loss, settings)
     for step_, value in history:
         print(f"step {step_:4d}  loss {value:.4f}")
@@ -144,23 +166,9 @@ def main(argv):
         "settings": settings._asdict(), "loss": history, "wall_s": time.time() - start,
         "train_long_loss": {"paper": before, "tuned": after},
     }
-    ekf.save_params(params, FLAGS.out, metadata)
-    print(f"wrote {FLAGS.out} after {metadata['wall_s']:.0f} s")
+    ekf.save_params(params, cli.OUT.value, metadata)
+    print(f"wrote {cli.OUT.value} after {metadata['wall_s']:.0f} s")
 
 
 if __name__ == "__main__":
-    from absl import app, flags
-    from ml_collections import config_flags
-
-    FLAGS = flags.FLAGS
-    config_flags.DEFINE_config_file("config", None, "configs/default.py", lock_config=True)
-    flags.DEFINE_string("out", None, "output JSON")
-    flags.DEFINE_string("cache_dir", "data_cache", "dataset cache")
-    flags.DEFINE_integer("segments", None, "segments per split (None: all)")
-    flags.DEFINE_integer("steps", None, "Adam steps (default: config.baselines.ekf_fit_steps)")
-    flags.DEFINE_integer("batch_size", FitSettings().batch_size, "segments per step")
-    flags.DEFINE_float("learning_rate", FitSettings().learning_rate, "Adam learning rate")
-    flags.DEFINE_float("gate_softness", FitSettings().gate_softness, "soft-gate temperature")
-    flags.DEFINE_integer("seed", FitSettings().seed, "minibatch seed")
-    flags.mark_flags_as_required(["config", "out"])
-    app.run(main)
+    cli.run(main)

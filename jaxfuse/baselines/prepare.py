@@ -32,7 +32,6 @@ from jaxfuse.baselines import agrobot, ekf, fit_ekf
 EKF_FILE = "ekf_tuned.json"
 AGROBOT_DIR = "agrobot"
 LOCK_FILE = ".prepare.lock"
-TRAINING_SPLITS = ("train_long", "train_short")
 EMPTY_LOCK_STALE_S = 30.0  # a lock file with no pid yet, older than this, is abandoned
 
 
@@ -144,13 +143,6 @@ def agrobot_ready(directory: Path) -> bool:
     return _loads(agrobot.load, directory, "Agrobot")
 
 
-def training_drives(config: ml_collections.ConfigDict) -> list[schema.Drive]:
-    """The learned filter's training data: the simulator's :data:`TRAINING_SPLITS`."""
-    from jaxfuse.sim import datasets  # the simulator is the default data
-
-    return [datasets.generate_split(config.data, split) for split in TRAINING_SPLITS]
-
-
 def prepare_baselines(
     config: ml_collections.ConfigDict,
     directory: Path,
@@ -164,8 +156,9 @@ def prepare_baselines(
         ``baselines.agrobot_max_windows``, ``loss`` and ``seed`` (and ``data`` when
         ``drives`` is None).
       directory: the folder (created if missing).
-      drives: batched training drives; None: :func:`training_drives` (generated only if
-        something has to be fitted).
+      drives: batched training drives; None:
+        :func:`jaxfuse.training_data.baseline_drives` (made only if something has to be
+        fitted).
       timeout_s: how long to wait for another process preparing the same folder.
 
     Returns:
@@ -183,7 +176,9 @@ def prepare_baselines(
         # Checked again under the lock: another process may have just written them.
         need_ekf, need_agrobot = not ekf_ready(ekf_path), not agrobot_ready(agrobot_dir)
         if (need_ekf or need_agrobot) and drives is None:
-            drives = training_drives(config)
+            from jaxfuse import training_data
+
+            drives = training_data.baseline_drives(config, directory / "log_cache")
         if need_ekf:
             start = time.perf_counter()
             settings = fit_ekf.FitSettings(steps=b.ekf_fit_steps, seed=config.seed)
@@ -206,5 +201,4 @@ def prepare_baselines(
     return ekf_path, agrobot_dir
 
 
-__all__ = ["AGROBOT_DIR", "EKF_FILE", "LockTimeout", "directory_lock", "prepare_baselines",
-           "training_drives"]
+__all__ = ["AGROBOT_DIR", "EKF_FILE", "LockTimeout", "directory_lock", "prepare_baselines"]

@@ -45,6 +45,31 @@ def export(model_config: ml_collections.ConfigDict, params: chex.ArrayTree,
     return out_dir
 
 
+def _folder(name_or_dir: str | Path) -> Path:
+    folder = Path(name_or_dir)
+    if not folder.is_dir():
+        folder = DIRECTORY / str(name_or_dir)
+    if not (folder / _MODEL).exists():
+        raise FileNotFoundError(f"{folder / _MODEL}: no exported model")
+    return folder
+
+
+def model_config(name_or_dir: str | Path = "default") -> ml_collections.ConfigDict:
+    """The model config the weights ``name`` (or exported into a directory) were built
+    from (see :func:`load`)."""
+    record = json.loads((_folder(name_or_dir) / _MODEL).read_text())
+    return ml_collections.ConfigDict(record["model_config"])
+
+
+def is_export(path: str | Path) -> bool:
+    """Whether ``path`` names shipped weights or a folder :func:`export` wrote."""
+    try:
+        _folder(path)
+    except FileNotFoundError:
+        return False
+    return True
+
+
 def load(name_or_dir: str | Path = "default") -> tuple[nets.FusionModel, chex.ArrayTree]:
     """The model and parameters shipped as ``name`` (or exported into a directory).
 
@@ -52,11 +77,7 @@ def load(name_or_dir: str | Path = "default") -> tuple[nets.FusionModel, chex.Ar
       FileNotFoundError: nothing exported there.
       ValueError: the weights differ from the digest saved with them.
     """
-    folder = Path(name_or_dir)
-    if not folder.is_dir():
-        folder = DIRECTORY / str(name_or_dir)
-    if not (folder / _MODEL).exists():
-        raise FileNotFoundError(f"{folder / _MODEL}: no exported model")
+    folder = _folder(name_or_dir)
     record = json.loads((folder / _MODEL).read_text())
     data = (folder / _PARAMS).read_bytes()
     if hashlib.sha256(data).hexdigest() != record["params_sha256"]:

@@ -712,9 +712,9 @@ def _split_defaults() -> dict:
 
 # Segment counts per scale: (train_short, train_long, test, trip duration in s).
 _SCALES = {
-    # A handful of segments for other modules' unit tests; generates in well under 1 s.
+    # A handful of segments for other modules' unit tests.
     "tiny": (8, 4, 4, 120.0),
-    # CPU-sized: ~15 min of training on 2 cores. 4,800 short (6.7 h) and 800 long (4.4 h)
+    # CPU-sized (train.py's default). 4,800 short (6.7 h) and 800 long (4.4 h)
     # segments: many routes, so every receiver profile and car variant is seen often;
     # 240 test segments (80 min, 48 per receiver profile) give per-profile errors with a
     # few percent of sampling noise; the trip is the full 30 min.

@@ -1,4 +1,4 @@
-"""Datasets: routes cut into segments, on-the-fly training batches, an evaluation cache.
+"""Datasets: routes cut into segments, simulated splits, an evaluation cache.
 
 Determinism: route r of a split draws every random number from
 ``SeedSequence([seed, SPLIT_IDS[split], r])`` (one child stream per module), and segment j
@@ -39,7 +39,7 @@ import hashlib
 import json
 import os
 import zipfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
@@ -409,56 +409,51 @@ def generate_split(
     return segments(cfg, split, range(start, start + count))
 
 
-def batch_indices(
-    cfg: ml_collections.ConfigDict, split: str, batch_size: int, epoch_seed: int, batch: int
-) -> np.ndarray:
-    """Segment indices of training batch ``batch`` (a pure function of its arguments).
+def drives_config(cfg: ml_collections.ConfigDict, receiver: str, count: int,
+                  duration_s: float, seed: int) -> ml_collections.ConfigDict:
+    """A data config whose ``test`` split is ``count`` whole drives of ``duration_s`` with
+    one receiver profile, every other setting ``cfg``'s: drives to write as logs
+    (:func:`write_logs`), for example of the held-out receiver."""
+    if receiver not in cfg.gnss.profiles:
+        raise ValueError(f"receiver: expected one of {list(cfg.gnss.profiles)}, got "
+                         f"{receiver!r}")
+    if count < 1 or duration_s <= 0:
+        raise ValueError(f"count, duration_s: expected positive values, got {count}, "
+                         f"{duration_s}")
+    out = cfg.copy_and_resolve_references()
+    out.seed = int(seed)
+    out.test.num_segments = int(count)
+    out.test.duration_s = float(duration_s)
+    out.test.segments_per_route = 1
+    out.test.receiver_mix = ml_collections.ConfigDict(
+        {name: float(name == receiver) for name in cfg.gnss.profiles})
+    return out
 
-    Each epoch visits routes in a fresh random order (seeded by the data seed, the split,
-    ``epoch_seed`` and the epoch number) and a route's segments consecutively, so a batch
-    of size bs simulates about bs / K + 1 routes. The last partial batch of an epoch is
-    dropped.
-    """
+
+def write_logs(cfg: ml_collections.ConfigDict, out_dir: str | os.PathLike,
+               split: str = "test", file_format: str = "csv") -> list[Path]:
+    """Write each route of ``split`` (one segment per route) as an open-format log
+    ``out_dir/drive_NNN`` (:func:`jaxfuse.io.logformat.write_drive`), truth included, the
+    warm-up left out; returns the folders."""
+    from jaxfuse.io.logformat import write_drive
+
     lay = layout(cfg, split)
-    total = cfg[split].num_segments
-    per_epoch = total // batch_size
-    if per_epoch == 0:
-        raise ValueError(f"batch_size {batch_size} exceeds the {total} segments of {split!r}")
-    epoch, pos = divmod(batch, per_epoch)
-    seq = np.random.SeedSequence([cfg.seed, SPLIT_IDS[split], epoch_seed, epoch])
-    routes = np.random.default_rng(seq).permutation(-(-total // lay.keep))
-    order = (routes[:, None] * lay.keep + np.arange(lay.keep)).ravel()
-    order = order[order < total]
-    return order[pos * batch_size : (pos + 1) * batch_size]
-
-
-def batch_iterator(
-    cfg: ml_collections.ConfigDict,
-    split: str,
-    batch_size: int,
-    epoch_seed: int,
-    start_batch: int = 0,
-) -> Iterator[schema.Drive]:
-    """Endless on-the-fly training batches ``[batch_size, ...]``, resumable at any batch.
-
-    Batch b is ``segments(cfg, split, batch_indices(cfg, split, batch_size, epoch_seed, b))``:
-    a training run restarted at ``start_batch`` sees exactly the data it would have seen.
-    """
-    batch = start_batch
-    while True:
-        yield segments(cfg, split, batch_indices(cfg, split, batch_size, epoch_seed, batch))
-        batch += 1
+    if lay.keep != 1 or lay.candidates != 1:
+        raise ValueError(f"config.{split}.segments_per_route: expected one segment per "
+                         f"route to write whole drives, got {lay.keep}")
+    out, folders = Path(out_dir), []
+    for route in range(cfg[split].num_segments):
+        whole = simulate_routes(cfg, split, [route])
+        drive = _cut(whole, 0, 0, lay)
+        folders.append(write_drive(drive, out / f"drive_{route:03d}",
+                                   file_format=file_format))
+    return folders
 
 
 def source_digest() -> str:
     """SHA-256 of the simulator's source (``jaxfuse/sim/*.py``, ``jaxfuse/schema.py`` and
     ``jaxfuse/io/logformat.py``, whose ``derive_missing_chassis`` it uses), hex."""
-    digest = hashlib.sha256()
-    paths = sorted({p for pattern in _SOURCE_GLOBS for p in _SOURCE_ROOT.glob(pattern)})
-    for path in paths:
-        digest.update(path.relative_to(_SOURCE_ROOT).as_posix().encode() + b"\0")
-        digest.update(path.read_bytes() + b"\0")
-    return digest.hexdigest()
+    return integrity.sources_digest(_SOURCE_ROOT, _SOURCE_GLOBS)
 
 
 def config_hash(cfg: ml_collections.ConfigDict) -> str:
@@ -466,29 +461,6 @@ def config_hash(cfg: ml_collections.ConfigDict) -> str:
     hex: a change to either invalidates a cache."""
     text = json.dumps(cfg.to_dict(), sort_keys=True, default=repr) + source_digest()
     return hashlib.sha256(text.encode()).hexdigest()
-
-
-def _leaves(drive: schema.Drive) -> dict[str, np.ndarray]:
-    out = {}
-    for name, value in drive._asdict().items():
-        if isinstance(value, tuple):
-            out.update({f"{name}.{k}": v for k, v in value._asdict().items()})
-        else:
-            out[name] = value
-    return out
-
-
-def _from_leaves(arrays) -> schema.Drive:
-    def group(cls, prefix):
-        return cls(**{k: arrays[f"{prefix}.{k}"] for k in cls._fields})
-
-    return schema.Drive(
-        frames=group(schema.SensorFrames, "frames"),
-        gnss=group(schema.GnssEpochs, "gnss"),
-        truth=arrays["truth"],
-        initial_state=arrays["initial_state"],
-        environment=arrays["environment"],
-    )
 
 
 def load_or_generate(cfg: ml_collections.ConfigDict, split: str, cache_dir: str) -> schema.Drive:
@@ -511,14 +483,14 @@ def load_or_generate(cfg: ml_collections.ConfigDict, split: str, cache_dir: str)
                 leaves = {k: data[k] for k in data.files if k != "config_hash"}
                 if (str(data["config_hash"]) == digest
                         and integrity.tree_digest(leaves) == manifest.get("arrays_sha256")):
-                    return _from_leaves(leaves)
+                    return schema.drive_from_arrays(leaves)
             print(f"{npz_path}: damaged or stale cache; generating it again")
     except FileNotFoundError:
         print(f"{npz_path}: not cached yet; generating it")
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
         print(f"{npz_path}: unreadable cache; generating it again")
     drive = generate_split(cfg, split)
-    arrays = _leaves(drive)
+    arrays = schema.drive_arrays(drive)
     integrity.atomic_write(npz_path, lambda f: np.savez(f, config_hash=np.array(digest), **arrays))
     manifest = {
         "format": CACHE_FORMAT,

@@ -24,7 +24,7 @@ def per_route(rngs: Sequence[np.random.Generator], draw: Callable) -> np.ndarray
 def normal(
     rngs: Sequence[np.random.Generator], shape: tuple[int, ...], dtype=np.float64
 ) -> np.ndarray:
-    """Standard normal draws ``[B, *shape]`` (float32 halves the cost of 100 Hz noise)."""
+    """Standard normal draws ``[B, *shape]`` (float32 for 100 Hz noise: half float64's bytes)."""
     return per_route(rngs, lambda r: r.standard_normal(shape, dtype=dtype))
 
 

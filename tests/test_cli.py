@@ -1,0 +1,105 @@
+"""The commands' one style (:mod:`jaxfuse.cli`): every command imports in one process, a
+``main`` runs in-process after parsing flags, and ``--help`` works from any directory."""
+
+import importlib
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from absl import app, flags
+
+from jaxfuse import cli
+
+REPO = Path(__file__).resolve().parents[1]
+COMMANDS = ("train", "jaxfuse.evaluate", "jaxfuse.simulate", "jaxfuse.baselines.fit_ekf",
+            "jaxfuse.baselines.agrobot", "jaxfuse.baselines.table")
+BENCHMARKS = ("long_drive", "simulate_speed", "latency", "throughput")
+TORCH = importlib.util.find_spec("torch") is not None
+
+
+@pytest.fixture
+def parse():
+    """``parse(*args)`` parses a command line into absl's global FLAGS; every flag is reset
+    before and after, so no test sees another's."""
+
+    def parse_(*args):
+        flags.FLAGS.unparse_flags()
+        flags.FLAGS(["prog", *args])
+
+    yield parse_
+    flags.FLAGS.unparse_flags()
+
+
+def test_every_command_imports_in_one_process_with_one_spelling_per_flag():
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        torch_cli = ("torch_reference.__main__",) if TORCH else ()
+        for name in (*COMMANDS, *BENCHMARKS, *torch_cli):
+            importlib.import_module(name)  # a DuplicateFlagError would raise here
+    finally:
+        sys.path.remove(str(REPO / "benchmarks"))
+    names = set(flags.FLAGS)
+    assert {"summary_json", "comma2k19", "gate_softness", "max_windows", "hours",
+            "evaluate", "ekf_params", "logs"} <= names
+    assert not [n for n in names if "-" in n]
+
+
+def test_shared_defaults_resolve_in_main(parse):
+    parse()
+    assert cli.CONFIG.value is None and cli.config_or("tiny").train.batch_size == 4
+    assert cli.value_or(cli.SEGMENTS, 400) == 400 and cli.config_args() == []
+    parse(f"--config={REPO / 'configs' / 'tiny.py'}", "--segments=3", "--logs=a,b")
+    assert cli.config_or("paper").train.batch_size == 4
+    assert cli.value_or(cli.SEGMENTS, 400) == 3 and cli.LOGS.value == ["a", "b"]
+    assert cli.config_args() == [f"--config={REPO / 'configs' / 'tiny.py'}"]
+
+
+def test_a_missing_required_flag_is_a_usage_error(parse):
+    from jaxfuse import simulate
+
+    parse()
+    with pytest.raises(app.UsageError, match="--split"):
+        simulate.main([])
+
+
+def test_simulate_main_in_process_writes_summary_and_plot(parse, tmp_path, capsys):
+    from jaxfuse import simulate
+
+    cfg_file = tmp_path / "cfg.py"
+    cfg_file.write_text(
+        "import ml_collections\n"
+        "from jaxfuse.sim.config import get_data_config\n"
+        "def get_config():\n"
+        "    c = ml_collections.ConfigDict()\n"
+        "    c.data = get_data_config('tiny')\n"
+        "    return c\n"
+    )
+    out_json, png = tmp_path / "s.json", tmp_path / "d.png"
+    parse(f"--config={cfg_file}", "--split=test", f"--summary_json={out_json}",
+          f"--plot={png}", f"--out={tmp_path / 'cache'}")
+    simulate.main([])
+    result = json.loads(out_json.read_text())
+    assert result["segments"] == 4 and result["hours"] > 0 and result["km"] > 0
+    keys = ("position_rmse_m", "position_p95_m", "reported_std_median_m", "share_of_time")
+    envs = result["environments"]
+    assert set(envs) >= {"open_sky", "urban_canyon", "dense_canopy", "tunnel", "overpass"}
+    assert all(set(keys) <= set(stats) for stats in envs.values())
+    assert sum(s["share_of_time"] for s in envs.values()) == pytest.approx(1.0)
+    assert any(s["position_rmse_m"] for s in envs.values())
+    assert png.read_bytes()[:4] == b"\x89PNG" and (tmp_path / "cache" / "test.npz").exists()
+    assert "urban_canyon" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("module, flag", [("jaxfuse.evaluate", "--checkpoint"),
+                                          ("jaxfuse.simulate", "--summary_json")])
+def test_help_exits_zero_from_an_empty_directory(tmp_path, module, flag):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    out = subprocess.run([sys.executable, "-m", module, "--help"], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert flag in out.stdout and "--config" in out.stdout  # shared flags listed too

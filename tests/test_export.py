@@ -1,0 +1,189 @@
+"""The exported filter (jaxfuse.export) run by jaxfuse.deploy: the same outputs as the
+in-process filter, without Flax, and refusing shapes it was not exported for."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from absl import flags
+
+from conftest import synthetic_drive, tiny_model_config
+from jaxfuse import deploy, export, pretrained, schema
+from jaxfuse import filter as jf
+
+REPO = Path(__file__).resolve().parents[1]
+SCAN_CYCLES = 4
+TOLERANCE = dict(rtol=1e-6, atol=1e-6)
+FIELDS = ("predicted", "updated", "validity_logits", "gain", "measurement")
+
+
+@pytest.fixture(scope="module")
+def exported_dir(model, params, tmp_path_factory):
+    return export.export(model, params, tiny_model_config(), tmp_path_factory.mktemp("export"),
+                         r=20, scan_cycles=SCAN_CYCLES)
+
+
+@pytest.fixture(scope="module")
+def exported(exported_dir):
+    return deploy.load(exported_dir)
+
+
+@pytest.fixture(scope="module")
+def packed(drive):
+    frames, gnss = export.pack_cycles(schema.drive_cycles(drive))
+    return np.asarray(frames), np.asarray(gnss)
+
+
+def _assert_outputs_equal(exported, packed_outputs, outputs):
+    got = exported.unpack_outputs(packed_outputs)
+    for name in FIELDS:
+        np.testing.assert_allclose(got[name], np.asarray(getattr(outputs, name)),
+                                   err_msg=name, **TOLERANCE)
+
+
+def test_exported_step_equals_the_in_process_step_over_a_drive(model, params, drive,
+                                                                exported, packed):
+    step = jf.make_step(model)
+    carry = jf.init_carry(model, drive.initial_state)
+    flat = exported.init_carry(drive.initial_state)
+    cycles = schema.drive_cycles(drive)
+    assert not cycles.gnss.available.all()  # missing epochs are part of the drive
+    for n in range(cycles.frames.dt.shape[0]):
+        carry, out = step(params, carry, jf.CycleInputs(*jax.tree.map(lambda a, n=n: a[n],
+                                                                      tuple(cycles))))
+        flat, packed_out = exported.step(flat, packed[0][n], packed[1][n])
+        _assert_outputs_equal(exported, packed_out, out)
+    np.testing.assert_allclose(np.asarray(flat), np.asarray(export.pack_carry(carry)),
+                               **TOLERANCE)
+    assert exported.unpack_carry(flat)["state"] == pytest.approx(np.asarray(carry.state),
+                                                                 rel=1e-6, abs=1e-6)
+
+
+def test_exported_scan_and_run_equal_the_in_process_run(model, params, drive, exported,
+                                                        packed):
+    cycles = schema.drive_cycles(drive)
+    carry, out = jf.make_run(model)(params, jf.init_carry(model, drive.initial_state), cycles)
+    start = exported.init_carry(drive.initial_state)
+    _, scanned = exported.scan(start, packed[0][:SCAN_CYCLES], packed[1][:SCAN_CYCLES])
+    _assert_outputs_equal(exported, scanned, jax.tree.map(lambda a: a[:SCAN_CYCLES], out))
+    # 10 cycles: two scans of 4, then two steps.
+    flat, outputs = exported.run(exported.init_carry(drive.initial_state), *packed)
+    assert outputs.shape[0] == cycles.frames.dt.shape[0]
+    _assert_outputs_equal(exported, outputs, out)
+    np.testing.assert_allclose(np.asarray(flat), np.asarray(export.pack_carry(carry)),
+                               **TOLERANCE)
+
+
+def test_filter_json_gives_shapes_channels_units_r_and_latency(exported_dir, model):
+    spec = json.loads((exported_dir / export.SPEC_FILE).read_text())
+    frames = spec["arrays"]["frames"]
+    assert frames["shape"] == [20, 17] and frames["dtype"] == "float32"
+    names = [c["name"] for c in frames["channels"]]
+    assert names[: schema.IMU_DIM] == [f"imu.{n}" for n in schema.IMU_CHANNELS]
+    assert names[schema.IMU_DIM: -1] == [f"chassis.{n}" for n in schema.CHASSIS_CHANNELS]
+    assert names[-1] == "dt" and all(c["unit"] for c in frames["channels"])
+    gnss = [c["name"] for c in spec["arrays"]["gnss"]["channels"]]
+    assert gnss[:4] == ["z.x", "z.y", "z.v", "z.psi"] and gnss[-3:] == [
+        "solution_type", "available", "latency"]
+    carry = spec["arrays"]["carry"]
+    assert carry["shape"] == [int(export.pack_carry(jf.init_carry(model, jnp.zeros(4))).size)]
+    assert spec["predictions_per_update"] == 20 and spec["scan_cycles"] == SCAN_CYCLES
+    assert spec["latency_s"]["accepted"] == [0.0, schema.MAX_LATENCY]
+    assert spec["model_config"]["motion_hidden"] == list(tiny_model_config().motion_hidden)
+    assert spec["functions"]["step"]["inputs"]["frames"] == [20, 17]
+
+
+def test_an_export_refuses_another_shape_naming_the_field(exported, packed, drive):
+    carry = exported.init_carry(drive.initial_state)
+    r40 = np.concatenate([packed[0][0], packed[0][1]])  # 40 frames: a 2.5 Hz cycle
+    with pytest.raises(ValueError, match=r"frames: expected shape \[20, 17\] .*got \[40, 17\]"):
+        exported.step(carry, r40, packed[1][0])
+    with pytest.raises(ValueError, match=r"gnss: expected shape \[13\] .*got \[12\]"):
+        exported.step(carry, packed[0][0], packed[1][0][:12])
+    with pytest.raises(ValueError, match=r"frames: expected shape \[4, 20, 17\] .*got \[3, 20"):
+        exported.scan(carry, packed[0][:3], packed[1][:3])
+    with pytest.raises(ValueError, match=r"carry: expected shape"):
+        exported.step(carry[:-1], packed[0][0], packed[1][0])
+
+
+def test_deploy_validates_values_as_the_schema_does(exported, packed, drive):
+    carry = exported.init_carry(drive.initial_state)
+    frames = packed[0][0].copy()
+    frames[3, 6] = 36.0 * 3.6  # km/h in the speed channel
+    with pytest.raises(ValueError, match=r"chassis.speed.*got 129.6 at index \[3\]"):
+        exported.step(carry, frames, packed[1][0])
+    gnss = packed[1][0].copy()
+    gnss[12] = 80.0  # milliseconds
+    with pytest.raises(ValueError, match=r"latency.*\[0.0, 1.0\] s"):
+        exported.step(carry, packed[0][0], gnss)
+    gnss = packed[1][0].copy()
+    gnss[0], gnss[11] = np.nan, 1.0  # a message without a position: a missing epoch
+    with pytest.warns(deploy.InputWarning, match="no finite position"):
+        _, out = exported.step(carry, packed[0][0], gnss)
+    assert exported.unpack_outputs(out)["gain"][:2].tolist() == [0.0, 0.0]
+
+
+def test_a_damaged_artifact_is_refused(exported_dir, tmp_path):
+    for name in (export.SPEC_FILE, *export.FILES.values()):
+        (tmp_path / name).write_bytes((exported_dir / name).read_bytes())
+    data = bytearray((tmp_path / export.FILES["step"]).read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (tmp_path / export.FILES["step"]).write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="damaged"):
+        deploy.load(tmp_path)
+
+
+def test_deploy_runs_in_a_process_where_flax_does_not_import(exported_dir, exported, packed,
+                                                            drive, tmp_path):
+    carry = exported.init_carry(drive.initial_state)
+    _, expected = exported.step(carry, packed[0][0], packed[1][0])
+    np.savez(tmp_path / "case.npz", state=drive.initial_state, frames=packed[0][0],
+             gnss=packed[1][0], expected=np.asarray(expected))
+    script = textwrap.dedent(f"""
+        import sys
+        sys.modules["flax"] = None  # import flax raises ImportError
+        import numpy as np
+        from jaxfuse import deploy
+        case = np.load({str(tmp_path / "case.npz")!r})
+        f = deploy.load({str(exported_dir)!r}, functions=("step",))
+        _, out = f.step(f.init_carry(case["state"]), case["frames"], case["gnss"])
+        np.testing.assert_allclose(np.asarray(out), case["expected"], rtol=1e-6, atol=1e-6)
+        loaded = sorted(m for m in sys.modules if m.startswith(("flax", "jaxfuse.", "chex",
+                                                                 "optax", "orbax")))
+        assert loaded == ["flax", "jaxfuse.deploy"], loaded  # "flax": the None stub
+        print("ok", f.unpack_outputs(out)["updated"].tolist())
+    """)
+    result = subprocess.run([sys.executable, "-c", script], cwd=tmp_path, capture_output=True,
+                            text=True, timeout=300,
+                            env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.startswith("ok")
+
+
+def test_export_command_on_the_shipped_weights(tmp_path):
+    from jaxfuse.export import main
+
+    flags.FLAGS.unparse_flags()
+    try:
+        flags.FLAGS(["prog", "--pretrained=default", f"--out={tmp_path}",
+                     "--export_scan_cycles=2"])
+        main([])
+    finally:
+        flags.FLAGS.unparse_flags()
+    f = deploy.load(tmp_path, functions=("step",))
+    assert f.spec["source"] == {"pretrained": "default"}
+    model, params = pretrained.load()
+    drive = synthetic_drive(num_cycles=3, seed=1)
+    cycles = schema.drive_cycles(drive)
+    frames, gnss = (np.asarray(a) for a in export.pack_cycles(cycles))
+    carry = jf.init_carry(model, drive.initial_state)
+    _, out = jf.make_run(model)(params, carry, cycles)
+    _, packed_out = f.run(f.init_carry(drive.initial_state), frames, gnss)
+    _assert_outputs_equal(f, packed_out, out)
