@@ -137,18 +137,26 @@ def _checkpoint_steps(workdir: Path) -> set[int]:
     return {int(p.name) for p in (workdir / "checkpoints").glob("[0-9]*") if p.name.isdigit()}
 
 
-def test_killed_three_times_then_resumed_matches_uninterrupted(tmp_path):
-    """train.py killed with SIGKILL at three moments (after a checkpoint appears, plus a
+def test_killed_twice_then_resumed_matches_uninterrupted(tmp_path):
+    """train.py killed with SIGKILL at two moments (after a checkpoint appears, plus a
     random delay that lands in training, evaluating or saving) resumes each time and ends
-    with the same parameters as a run that was never interrupted."""
-    # A checkpoint every step and 8 steps, so that every kill lands before the end.
+    with the same parameters as a run that was never interrupted. It trains on recorded
+    drives (``--logs``), the data path with an on-disk cache that a kill can interrupt;
+    in-memory simulated data resumes alike (``test_resume_equals_uninterrupted_run``)."""
+    from jaxfuse.sim import datasets
+
+    drives = datasets.write_logs(datasets.drives_config(
+        tiny.get_config().data, "spp_sbas", 2, 60.0, seed=5), tmp_path / "logs")
+    # Two drives (one validates): 7 steps, a checkpoint after each, so that every kill
+    # lands before the end.
     command = [sys.executable, "train.py", "--config", "configs/tiny.py", "--noevaluate",
-               "--config.train.checkpoint_every=1", "--config.train.short_epochs=3"]
+               f"--logs={drives[0]},{drives[1]}", "--sim_share=0",
+               "--config.train.checkpoint_every=1"]
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     killed = tmp_path / "killed"
     rng = np.random.default_rng(0)
     kills = 0
-    for _ in range(3):
+    for _ in range(2):
         before = _checkpoint_steps(killed) if killed.exists() else set()
         proc = subprocess.Popen([*command, f"--workdir={killed}"], cwd=REPO, env=env,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -162,7 +170,7 @@ def test_killed_three_times_then_resumed_matches_uninterrupted(tmp_path):
             proc.send_signal(signal.SIGKILL)
             kills += 1
         proc.wait()
-    assert kills >= 2, "the runs finished before they could be killed"
+    assert kills == 2, "a run finished before it could be killed"
     subprocess.run([*command, f"--workdir={killed}"], cwd=REPO, env=env, check=True,
                    capture_output=True, timeout=600)
     clean = tmp_path / "clean"

@@ -1,14 +1,9 @@
 """Training on recorded drives: finding, caching and windowing logs, the split by drive,
-the simulator share, fine-tuning from a checkpoint and resuming after kill -9."""
+the simulator share and fine-tuning from a checkpoint (kill -9 and resume on logs:
+``tests/test_training.py``)."""
 
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 
@@ -146,35 +141,3 @@ def test_fine_tuning_on_logs_lowers_the_loss_on_held_out_logs(log_root, pretrain
     loss = training.make_eval_loss(model, config.loss)
     _, state = training.train(config, tmp_path / "finetuned")
     assert float(loss(state.params, held_out).total) < float(loss(before, held_out).total)
-
-
-def _steps(workdir: Path) -> set[int]:
-    folder = workdir / "checkpoints"
-    return {int(p.name) for p in folder.iterdir() if p.name.isdigit()} if folder.exists() else set()
-
-
-def test_training_on_logs_killed_then_resumed_matches_an_uninterrupted_run(log_root, tmp_path):
-    # Two drives (one validates): 7 steps, a checkpoint after each.
-    command = [sys.executable, "train.py", "--config", "configs/tiny.py", "--noevaluate",
-               f"--logs={log_root / 'drive_000'},{log_root / 'drive_001'}", "--sim_share=0",
-               "--config.train.checkpoint_every=1"]
-    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
-    killed = tmp_path / "killed"
-    proc = subprocess.Popen([*command, f"--workdir={killed}"], cwd=REPO, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 300
-    while proc.poll() is None and time.time() < deadline and len(_steps(killed)) < 2:
-        time.sleep(0.02)
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL, "the run finished before it could be killed"
-    subprocess.run([*command, f"--workdir={killed}"], cwd=REPO, env=env, check=True,
-                   capture_output=True, timeout=600)
-    clean = tmp_path / "clean"
-    subprocess.run([*command, f"--workdir={clean}"], cwd=REPO, env=env, check=True,
-                   capture_output=True, timeout=600)
-    _, resumed = training.restore_params(killed / "checkpoints")
-    _, reference = training.restore_params(clean / "checkpoints")
-    assert all(np.array_equal(a, b) for a, b in
-               zip(jax.tree.leaves(resumed), jax.tree.leaves(reference), strict=True))
