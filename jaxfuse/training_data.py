@@ -74,10 +74,6 @@ class Mixture:
             return taken[0]
         return jax.tree.map(lambda *parts: np.concatenate(parts), *taken)
 
-    def share(self, index: int) -> float:
-        """The share of rows that part ``index`` holds."""
-        return len(self.parts[index]) / len(self) if len(self) else 0.0
-
 
 def as_segments(stage) -> Segments:
     """A stacked drive as :class:`ArraySegments`; any :class:`Segments` as itself."""

@@ -29,6 +29,7 @@ training draws its batches from:
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -136,13 +137,13 @@ def _search(path: Path) -> list[DriveSource]:
     return out
 
 
+@functools.cache  # the source does not change while a process runs; read it once
 def reader_digest() -> str:
     """SHA-256 of the readers' source (``jaxfuse/io/*.py`` and ``jaxfuse/schema.py``)."""
     return integrity.sources_digest(_READER_ROOT, _READER_SOURCES)
 
 
-def source_key(source: DriveSource, rate_hz: float, predictions_per_update: int,
-               readers: str | None = None) -> str:
+def source_key(source: DriveSource, rate_hz: float, predictions_per_update: int) -> str:
     """The cache key of a drive read at the model's rates (see the module docstring)."""
     stamp = []
     for folder in source.paths:
@@ -150,7 +151,7 @@ def source_key(source: DriveSource, rate_hz: float, predictions_per_update: int,
             st = file.stat()
             stamp.append([str(file), st.st_size, st.st_mtime_ns])
     text = json.dumps({"kind": source.kind, "files": stamp, "rate_hz": rate_hz,
-                       "R": predictions_per_update, "readers": readers or reader_digest()})
+                       "R": predictions_per_update, "readers": reader_digest()})
     return hashlib.sha256(text.encode()).hexdigest()
 
 
