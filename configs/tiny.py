@@ -33,7 +33,9 @@ def get_config():
     from jaxfuse.sim.config import get_data_config
 
     config.data = get_data_config("tiny")
-    # Enough segments for two batches of 4 per stage plus 4 for validation.
-    config.data.train_short.num_segments = 8
+    # Four batches of 4 short segments, two of long ones plus 4 for validation: the
+    # shapes and step count of the training tests' data, so one process compiles the
+    # train step once for both (training.compiled_steps).
+    config.data.train_short.num_segments = 16
     config.data.train_long.num_segments = 12
     return config

@@ -65,8 +65,13 @@ class Plan(NamedTuple):
     batch: int
 
 
+# The config.train fields make_optimizer reads (what its compiled steps depend on).
+OPTIMIZER_FIELDS = ("learning_rate", "warmup_steps", "grad_clip_norm", "weight_decay")
+
+
 def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
-    """Global-norm clipping then AdamW with warm-up and cosine decay."""
+    """Global-norm clipping then AdamW with warm-up and cosine decay (reads
+    ``OPTIMIZER_FIELDS`` of ``train_config``)."""
     schedule = optax.warmup_cosine_decay_schedule(
         init_value=0.0,
         peak_value=train_config.learning_rate,
@@ -134,6 +139,31 @@ def make_train_step(model, optimizer, loss_config, seed: int,
 def make_eval_loss(model, loss_config):
     """``eval_loss(params, batch) -> LossTerms``, jitted; dropout off."""
     return jax.jit(lambda params, batch: batch_loss(model, params, batch, loss_config))
+
+
+# The jitted steps of recent train() calls, by configuration: a process that trains
+# again with the same settings (a sweep over seeds of data, a resumed or repeated run,
+# the test suite) reuses their compiled executables instead of compiling again.
+_COMPILED: dict[str, tuple] = {}
+_COMPILED_KEEP = 4
+
+
+def compiled_steps(config: ml_collections.ConfigDict, total_steps: int):
+    """``(model, optimizer, train_step, eval_loss)`` for ``config`` and ``total_steps``
+    (the learning-rate schedule's length), built once per process and configuration."""
+    optimizer_fields = {k: config.train[k] for k in OPTIMIZER_FIELDS}
+    key = json.dumps([_plain(config[k].to_dict()) for k in ("model", "loss", "augment")]
+                     + [optimizer_fields, config.seed, total_steps], sort_keys=True, default=str)
+    if key not in _COMPILED:
+        model = nets.make_model(config.model)
+        optimizer = make_optimizer(config.train, total_steps)
+        _COMPILED[key] = (model, optimizer,
+                          make_train_step(model, optimizer, config.loss, config.seed,
+                                          config.augment),
+                          make_eval_loss(model, config.loss))
+        while len(_COMPILED) > _COMPILED_KEEP:
+            _COMPILED.pop(next(iter(_COMPILED)))
+    return _COMPILED[key]
 
 
 def data_mesh(devices=None) -> Mesh:
@@ -498,8 +528,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
         )
     total_steps = sum(s * e for s, e in zip(stage_steps, stage_epochs, strict=True))
 
-    model = nets.make_model(config.model)
-    optimizer = make_optimizer(tc, total_steps)
+    model, optimizer, train_step, eval_loss = compiled_steps(config, total_steps)
     params = (jf.init_params(model, jax.random.key(config.seed)) if init_params is None
               else jax.tree.map(jnp.asarray, init_params))
     state = TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params))
@@ -514,8 +543,6 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     best_steps = set(best.all_steps())
     state = replicate(state, mesh)
 
-    train_step = make_train_step(model, optimizer, config.loss, config.seed, config.augment)
-    eval_loss = make_eval_loss(model, config.loss)
     validation = shard_batch(data.validation, mesh)
     writer = MetricsWriter(workdir)
     data_digest = data.digest

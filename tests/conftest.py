@@ -1,5 +1,8 @@
-"""Shared fixtures: a tiny model, its parameters and synthetic cycles (no simulator)."""
+"""Shared fixtures: a tiny model, its parameters and synthetic cycles (no simulator), and
+the main job (``python train.py``) on the tiny config, run once per session."""
 
+import contextlib
+import io
 import os
 from pathlib import Path
 
@@ -98,3 +101,24 @@ def jitted_run(model):
 @pytest.fixture(scope="session")
 def zero_params(params):
     return jax.tree.map(jnp.zeros_like, params)
+
+
+@pytest.fixture(scope="session")
+def main_job(tmp_path_factory):
+    """``python train.py --config configs/tiny.py --workdir W``, in this process (its
+    compiled steps are shared with the other tests): ``(W, stdout)``."""
+    from absl import flags
+
+    import train
+
+    workdir = tmp_path_factory.mktemp("main_job")
+    config_file = Path(__file__).resolve().parents[1] / "configs" / "tiny.py"
+    flags.FLAGS.unparse_flags()
+    flags.FLAGS(["train.py", f"--config={config_file}", f"--workdir={workdir}"])
+    out = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(out):
+            train.main([])
+    finally:
+        flags.FLAGS.unparse_flags()
+    return workdir, out.getvalue()

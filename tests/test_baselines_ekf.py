@@ -383,14 +383,14 @@ def test_fallback_std_and_unknown_type_are_fitted_for_receivers_reporting_no_std
         solution_type=np.full(nan.shape, int(schema.SolutionType.UNKNOWN), np.int32)))
     mixed = schema.stack_drives([jax.tree.map(lambda a, i=i: a[i], d)
                                  for d in (reporting, logger) for i in range(4)])
-    loss = fit_ekf.make_loss(default.get_loss_config(), gate_softness=1.0)
     start = ekf.tuned_initial_params()._replace(log_fallback_std=jnp.log(jnp.full(4, 20.0)))
-    grads = jax.jit(jax.grad(loss))(start, mixed)
-    assert np.all(np.abs(grads.log_fallback_std[:2]) > 0)
-    assert np.all(np.abs(grads.log_inflation[0, :2]) > 0)  # row 0: UNKNOWN
     settings = fit_ekf.FitSettings(steps=30, batch_size=8, learning_rate=0.1)
     fitted, _ = fit_ekf.fit([mixed], default.get_loss_config(), settings, initial=start,
                             log_every=10)
+    # Adam moves exactly the entries whose gradient was ever non-zero.
+    assert np.all(np.asarray(fitted.log_fallback_std[:2]) != np.asarray(start.log_fallback_std[:2]))
+    assert np.all(np.asarray(fitted.log_inflation[0, :2])
+                  != np.asarray(start.log_inflation[0, :2]))  # row 0: UNKNOWN
     sigma = np.sqrt(ekf.measurement_variance(fitted, jax.tree.map(lambda a: a[5, 0],
                                                                   mixed.gnss)))
     assert 0.5 < sigma[0] < 12.0, sigma  # from 20 m towards the logger's 2 m

@@ -37,17 +37,6 @@ def test_table_places_each_method_in_paper_order_with_a_dash_for_no_heading():
     assert agrobot.count("—") == 2  # heading on both sets
 
 
-@pytest.fixture(scope="module")
-def main_job(tmp_path_factory):
-    workdir = tmp_path_factory.mktemp("main_job")
-    result = subprocess.run(
-        [sys.executable, "train.py", "--config", "configs/tiny.py", f"--workdir={workdir}"],
-        cwd=REPO, capture_output=True, text=True, timeout=900,
-    )
-    assert result.returncode == 0, result.stderr[-3000:]
-    return workdir, result.stdout
-
-
 def test_per_receiver_table_marks_the_held_out_profile():
     per = {"rtk": {"gnss": _metrics(1.0, 0.1)}, "new": {"gnss": _metrics(2.0, None)}}
     table = evaluate.format_groups(per, "test: per receiver", held_out="new")

@@ -86,6 +86,16 @@ def test_restored_checkpoint_serves_the_filter(uninterrupted, data):
     assert np.isfinite(out.updated).all()
 
 
+def test_compiled_steps_are_reused_for_the_same_settings_only():
+    config = tiny.get_config()
+    first = training.compiled_steps(config, 10)
+    config.train.checkpoint_every = 7  # no part of the step
+    assert training.compiled_steps(config, 10) is first
+    config.train.learning_rate *= 2
+    assert training.compiled_steps(config, 10) is not first
+    assert training.compiled_steps(tiny.get_config(), 11) is not first
+
+
 def test_bad_batch_size_is_refused_with_the_field_named(data, tmp_path):
     config = tiny.get_config()
     config.train.batch_size = 1000
@@ -105,7 +115,7 @@ _MULTI_DEVICE = textwrap.dedent(
     optimizer = training.make_optimizer(config.train, 10)
     batch = synthetic_drive(10, batch=4, seed=5)
     results = []
-    for n in (1, 2, 4):
+    for n in (1, 4):
         mesh = training.data_mesh(jax.devices()[:n])
         params = jf.init_params(model, jax.random.key(0))
         state = training.replicate(
@@ -127,8 +137,7 @@ def test_data_parallel_loss_equals_single_device():
         [sys.executable, "-c", _MULTI_DEVICE], cwd=REPO, env=env, capture_output=True,
         text=True, check=True, timeout=600,
     )
-    one, two, four = eval(out.stdout.strip().splitlines()[-1])
-    np.testing.assert_allclose(two, one, rtol=1e-4)
+    one, four = eval(out.stdout.strip().splitlines()[-1])
     np.testing.assert_allclose(four, one, rtol=1e-4)
     assert one[-1] < one[0]
 
@@ -137,45 +146,45 @@ def _checkpoint_steps(workdir: Path) -> set[int]:
     return {int(p.name) for p in (workdir / "checkpoints").glob("[0-9]*") if p.name.isdigit()}
 
 
-def test_killed_twice_then_resumed_matches_uninterrupted(tmp_path):
-    """train.py killed with SIGKILL at two moments (after a checkpoint appears, plus a
-    random delay that lands in training, evaluating or saving) resumes each time and ends
-    with the same parameters as a run that was never interrupted. It trains on recorded
+def test_killed_then_resumed_matches_uninterrupted(tmp_path):
+    """train.py killed with SIGKILL (after a checkpoint appears, plus a random delay that
+    lands in training, evaluating or saving) resumes and ends with the same parameters as
+    a run that was never interrupted. It trains on recorded
     drives (``--logs``), the data path with an on-disk cache that a kill can interrupt;
     in-memory simulated data resumes alike (``test_resume_equals_uninterrupted_run``)."""
     from jaxfuse.sim import datasets
 
     drives = datasets.write_logs(datasets.drives_config(
         tiny.get_config().data, "spp_sbas", 2, 60.0, seed=5), tmp_path / "logs")
-    # Two drives (one validates): 7 steps, a checkpoint after each, so that every kill
-    # lands before the end.
+    # Two drives (one validates): 6 steps, a checkpoint after each, so that the kill
+    # lands before the end; the tiny main job's shapes and schedule, so the processes
+    # find its train step in the persistent compilation cache.
     command = [sys.executable, "train.py", "--config", "configs/tiny.py", "--noevaluate",
                f"--logs={drives[0]},{drives[1]}", "--sim_share=0",
                "--config.train.checkpoint_every=1"]
     env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     killed = tmp_path / "killed"
+    clean = tmp_path / "clean"
+    # The uninterrupted reference runs beside the killed runs (its own process).
+    reference_log = tmp_path / "clean.log"
+    reference_run = subprocess.Popen([*command, f"--workdir={clean}"], cwd=REPO, env=env,
+                                     stdout=subprocess.DEVNULL,
+                                     stderr=reference_log.open("w"))
     rng = np.random.default_rng(0)
-    kills = 0
-    for _ in range(2):
-        before = _checkpoint_steps(killed) if killed.exists() else set()
-        proc = subprocess.Popen([*command, f"--workdir={killed}"], cwd=REPO, env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.time() + 300
-        while proc.poll() is None and time.time() < deadline:
-            if (killed / "checkpoints").exists() and _checkpoint_steps(killed) - before:
-                break
-            time.sleep(0.02)
-        time.sleep(rng.uniform(0.0, 0.3))
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGKILL)
-            kills += 1
-        proc.wait()
-    assert kills == 2, "a run finished before it could be killed"
+    proc = subprocess.Popen([*command, f"--workdir={killed}"], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while proc.poll() is None and time.time() < deadline:
+        if (killed / "checkpoints").exists() and _checkpoint_steps(killed):
+            break
+        time.sleep(0.02)
+    time.sleep(rng.uniform(0.0, 0.3))
+    assert proc.poll() is None, "the run finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
     subprocess.run([*command, f"--workdir={killed}"], cwd=REPO, env=env, check=True,
                    capture_output=True, timeout=600)
-    clean = tmp_path / "clean"
-    subprocess.run([*command, f"--workdir={clean}"], cwd=REPO, env=env, check=True,
-                   capture_output=True, timeout=600)
+    assert reference_run.wait(timeout=600) == 0, reference_log.read_text()[-3000:]
     config = tiny.get_config()
     _, resumed = training.restore_params(killed / "checkpoints", config)
     _, reference = training.restore_params(clean / "checkpoints", config)

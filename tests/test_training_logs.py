@@ -120,20 +120,14 @@ def test_the_simulator_share_is_respected(log_root, tmp_path, share):
     assert data.summary["validation_drives"] and data.validation.truth.shape[1] == 2000
 
 
-@pytest.fixture(scope="module")
-def pretrained_dir(tmp_path_factory):
-    """A tiny model trained briefly on the simulator: the checkpoint to fine-tune."""
-    workdir = tmp_path_factory.mktemp("pretrained")
-    training.train(tiny.get_config(), workdir)
-    return workdir
-
-
-def test_fine_tuning_on_logs_lowers_the_loss_on_held_out_logs(log_root, pretrained_dir,
-                                                              tmp_path):
+def test_fine_tuning_on_logs_lowers_the_loss_on_held_out_logs(log_root, main_job, tmp_path):
+    """From the main job's checkpoint (a tiny model trained on the simulator)."""
+    pretrained_dir = main_job[0]
     config = _config([log_root / f"drive_00{i}" for i in range(4)], 0.25)
     config.train.init = str(pretrained_dir)
     config.train.checkpoint_every = 1000  # saves (and validates) only at the end
     config.train.learning_rate = 3e-3
+    config.train.long_epochs = 0  # the 5 s stage alone: one train step to compile
     config.logs.test = (str(log_root / "drive_004"), str(log_root / "drive_005"))
     held_out, names = training_data.test_windows(config, tmp_path / "cache")
     assert set(names) == {f"{log_root.name}/drive_004", f"{log_root.name}/drive_005"}
