@@ -31,6 +31,9 @@ from ml_collections import config_flags  # noqa: E402
 from jaxfuse import schema  # noqa: E402
 
 DEFAULT_CONFIG = str(REPO / "configs" / "paper.py")
+# Defined once for the benchmarks that take it (long_drive, log_training).
+HOURS = flags.DEFINE_float("hours", 2.0, "hours of driving (long_drive) or of logs to "
+                           "write and train on (log_training)")
 
 
 def load_config(spec: str, model: bool = False) -> ml_collections.ConfigDict:

@@ -26,13 +26,11 @@ from pathlib import Path
 
 import common
 import jax
-from absl import flags
 
 from jaxfuse import batching, cli, nets, training, training_data
 from jaxfuse import filter as jf
 from jaxfuse.sim import datasets
 
-_HOURS = flags.DEFINE_float("hours", 2.0, "hours of logs to write and train on")
 cli.uses(cli.CONFIG, cli.BATCH_SIZE, cli.STEPS, cli.JSON)
 
 _DRIVE_S = 600.0
@@ -65,7 +63,7 @@ def main(argv):
     config = cli.config_or("default")
     batch_size = cli.value_or(cli.BATCH_SIZE, config.train.batch_size)
     steps = cli.value_or(cli.STEPS, 30)
-    drives = max(1, round(_HOURS.value * 3600.0 / _DRIVE_S))
+    drives = max(1, round(common.HOURS.value * 3600.0 / _DRIVE_S))
     root = Path(tempfile.mkdtemp(prefix="jaxfuse-logs-"))
     try:
         logs_cfg = datasets.drives_config(config.data, "spp_sbas", drives, _DRIVE_S,

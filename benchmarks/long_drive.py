@@ -37,7 +37,6 @@ from jaxfuse.sim.config import get_data_config
 
 OFFSET = np.array([120e3, -90e3])  # m
 
-_HOURS = flags.DEFINE_float("hours", 2.0, "hours of driving")
 _CHUNK = flags.DEFINE_integer("chunk", 500, "cycles per chunk of the chunked run")
 # How the script runs itself in a subprocess per form of the filter.
 _MODE = flags.DEFINE_enum("long_drive_mode", None, ("scan", "chunked", "streaming"),
@@ -115,7 +114,7 @@ def run_mode(mode: str, model_config, hours: float, chunk: int, dead_reckoning: 
 
 
 def _in_subprocess(mode: str, dead_reckoning: bool, offset) -> dict:
-    command = [sys.executable, __file__, *cli.config_args(), f"--hours={_HOURS.value}",
+    command = [sys.executable, __file__, *cli.config_args(), f"--hours={common.HOURS.value}",
                f"--chunk={_CHUNK.value}", f"--long_drive_mode={mode}",
                f"--long_drive_offset={offset[0]},{offset[1]}"]
     if dead_reckoning:
@@ -127,7 +126,7 @@ def _in_subprocess(mode: str, dead_reckoning: bool, offset) -> dict:
 def main(argv):
     """Each form of the filter in its own process, then the table (see the module doc)."""
     del argv
-    hours = _HOURS.value
+    hours = common.HOURS.value
     if _MODE.value:
         model_config = cli.config_or("paper").model
         print(json.dumps(run_mode(_MODE.value, model_config, hours, _CHUNK.value,
