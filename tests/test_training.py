@@ -149,9 +149,9 @@ def _checkpoint_steps(workdir: Path) -> set[int]:
 def test_killed_then_resumed_matches_uninterrupted(tmp_path):
     """train.py killed with SIGKILL (after a checkpoint appears, plus a random delay that
     lands in training, evaluating or saving) resumes and ends with the same parameters as
-    a run that was never interrupted. It trains on recorded
-    drives (``--logs``), the data path with an on-disk cache that a kill can interrupt;
-    in-memory simulated data resumes alike (``test_resume_equals_uninterrupted_run``)."""
+    a run that was never interrupted. It trains on recorded drives (``--logs``), the data
+    path with an on-disk cache that a kill can interrupt; in-memory simulated data resumes
+    alike (``test_resume_equals_uninterrupted_run``)."""
     from jaxfuse.sim import datasets
 
     drives = datasets.write_logs(datasets.drives_config(
