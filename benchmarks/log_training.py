@@ -84,12 +84,11 @@ def main(argv):
         model = nets.make_model(config.model)
         optimizer = training.make_optimizer(config.train, 10_000)
         params = jf.init_params(model, jax.random.key(0))
-        state = training.TrainState(jax.numpy.zeros((), jax.numpy.int32), params,
-                                    optimizer.init(params))
+        state = training.init_state(params, optimizer)
         mesh = training.data_mesh()
         state = training.replicate(state, mesh)
         train_step = training.make_train_step(model, optimizer, config.loss, config.seed,
-                                              config.augment)
+                                              config.augment, config.train.average_decay)
         rows = []
         for stage, split in enumerate(("train_short", "train_long")):
             simulated = training_data.ArraySegments(

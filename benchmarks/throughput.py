@@ -45,7 +45,6 @@ from pathlib import Path
 
 import common
 import jax
-import jax.numpy as jnp
 import numpy as np
 from absl import flags
 
@@ -116,7 +115,7 @@ def bench_jaxfuse(config, pool, batches, repeats: int, devices) -> list[dict]:
         # Fresh parameters each time: the step donates its state, and replicating onto a
         # single device keeps the same buffers, so a reused tree would be deleted.
         params = jf.init_params(model, jax.random.key(config.seed))
-        state = training.TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params))
+        state = training.init_state(params, optimizer)
         state = training.replicate(state, mesh)
         picked = batch_rows(size, batch)
         data, gather_s = common.timed_once(
@@ -124,7 +123,8 @@ def bench_jaxfuse(config, pool, batches, repeats: int, devices) -> list[dict]:
 
         # No augmentation: the torch reference's step has none (see the module docstring).
         train_step = training.make_train_step(model, optimizer, config.loss, config.seed,
-                                              augment_config=None)
+                                              augment_config=None,
+                                              average_decay=config.train.average_decay)
         compiled, compile_s = common.timed_once(
             lambda s=state, d=data, f=train_step: f.lower(s, d).compile(), wait=_no_wait)
         state, terms = compiled(state, data)  # warm-up

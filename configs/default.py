@@ -61,6 +61,8 @@ def get_train_config() -> ml_collections.ConfigDict:
     t.learning_rate = 1e-2  # the paper's initial rate
     t.weight_decay = 1e-4
     t.grad_clip_norm = 1.0
+    # Validation and best/ use the parameters averaged over about the last 100 steps.
+    t.average_decay = 0.99
     t.warmup_steps = 20
     t.batch_size = 64
     # Stage 1: 5 s segments; stage 2: fine-tuning on 20 s segments (paper: 3000 + 600
@@ -96,6 +98,12 @@ def get_augment_config() -> ml_collections.ConfigDict:
     a.outlier_good_flags = 0.5
     # Where a filter that has run for a while may be: metres, a few tenths of m/s, ~2 deg.
     a.initial_error_std = (2.0, 2.0, 0.3, 0.03)
+    # A quarter of the segments start as after an outage of 2 s to 3 min (tunnels run
+    # minutes): dead reckoning on MEMS gyros and CAN speed drifts about 0.3 m per second
+    # of outage and 0.1 deg/s (the tuned EKF reaches 98 m after the trip's 158 s tunnel).
+    a.outage_start_prob = 0.25
+    a.outage_start_s = (2.0, 180.0)
+    a.outage_error_rate = (0.3, 0.3, 0.0, 0.0015)
     return a
 
 

@@ -28,12 +28,22 @@ simulated or logged data set shows too rarely; training makes both common:
   segment's filter starts ``initial_error_std`` (x, y, v, psi) away from the truth, so
   the first epochs already reward using the fixes. The losses still compare with the
   truth.
+* **Starts after an outage.** A filter leaving a tunnel has dead-reckoned for minutes
+  and may be tens of metres and a few degrees off; the first fixes that re-acquire are
+  right and must be taken, although in open sky an innovation that size marks a wild
+  fix. Training segments are 5 and 20 s of mostly good sky, so they never show it. A
+  share ``outage_start_prob`` of the segments starts as after an outage of log-uniform
+  length in ``outage_start_s``: the filter's clock of unaided time
+  (:func:`jaxfuse.filter.unaided_clock`) starts at that length, and its start error
+  grows with it by ``outage_error_rate`` per second.
 
 Everything is a pure function of the batch and a key (the train step's, a function of
 the step), so a resumed run sees the same augmented batches.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import chex
 import jax
@@ -143,21 +153,46 @@ def inject_outliers(gnss: schema.GnssEpochs, key: chex.PRNGKey, prob: float,
     )
 
 
+class Starts(NamedTuple):
+    """Where each segment's filter starts.
+
+    Attributes:
+      state: ``[B, 4]`` the initial state estimates (m, m, m/s, rad).
+      unaided_s: ``[B]`` how long each has been dead-reckoned (s; 0: just measured).
+    """
+
+    state: chex.Array
+    unaided_s: chex.Array
+
+
 def perturbed_starts(initial_state: chex.Array, key: chex.PRNGKey,
-                     std: tuple[float, float, float, float]) -> chex.Array:
-    """Filter starts ``[B, 4]``: the true initial states plus normal errors of ``std``
-    (m, m, m/s, rad), heading wrapped."""
-    noise = jax.random.normal(key, initial_state.shape) * jnp.asarray(std, jnp.float32)
-    start = initial_state + noise
-    return start.at[..., 3].set(jnp.mod(start[..., 3] + jnp.pi, 2.0 * jnp.pi) - jnp.pi)
+                     std: tuple[float, float, float, float],
+                     outage_prob: float = 0.0,
+                     outage_s: tuple[float, float] = (1.0, 1.0),
+                     outage_error_rate: tuple[float, float, float, float] = (0.0,) * 4,
+                     ) -> Starts:
+    """Filter starts: the true initial states ``[B, 4]`` plus normal errors of ``std``
+    (m, m, m/s, rad), heading wrapped; with probability ``outage_prob`` a segment starts
+    after an outage of log-uniform length in ``outage_s`` (s), its error std grown by
+    ``outage_error_rate`` (per second) times that length."""
+    noise_key, outage_key, length_key = jax.random.split(key, 3)
+    batch = initial_state.shape[:-1]
+    lo, hi = jnp.log(jnp.asarray(outage_s, jnp.float32))
+    length = jnp.exp(lo + (hi - lo) * jax.random.uniform(length_key, batch))
+    unaided_s = jnp.where(jax.random.uniform(outage_key, batch) < outage_prob, length, 0.0)
+    scale = (jnp.asarray(std, jnp.float32)
+             + jnp.asarray(outage_error_rate, jnp.float32) * unaided_s[..., None])
+    start = initial_state + jax.random.normal(noise_key, initial_state.shape) * scale
+    start = start.at[..., 3].set(jnp.mod(start[..., 3] + jnp.pi, 2.0 * jnp.pi) - jnp.pi)
+    return Starts(start, unaided_s)
 
 
 def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
-                  config: ml_collections.ConfigDict) -> tuple[schema.Drive, chex.Array]:
+                  config: ml_collections.ConfigDict) -> tuple[schema.Drive, Starts]:
     """The randomisations on a training batch ``[B, ...]`` (``config.augment``).
 
     Returns:
-      (the batch with its receiver reports randomised, the filter starts ``[B, 4]``).
+      (the batch with its receiver reports randomised, the filters' :class:`Starts`).
     """
     mask_key, convention_key, outlier_key, start_key = jax.random.split(key, 4)
     gnss = rescale_conventions(batch.gnss, convention_key, tuple(config.std_scale),
@@ -165,5 +200,7 @@ def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
     gnss = mask_quality(gnss, mask_key, config.mask_prob, config.all_absent_prob)
     gnss = inject_outliers(gnss, outlier_key, config.outlier_prob,
                            tuple(config.outlier_range_m), config.outlier_good_flags)
-    starts = perturbed_starts(batch.initial_state, start_key, tuple(config.initial_error_std))
+    starts = perturbed_starts(batch.initial_state, start_key, tuple(config.initial_error_std),
+                              config.outage_start_prob, tuple(config.outage_start_s),
+                              tuple(config.outage_error_rate))
     return batch._replace(gnss=gnss), starts

@@ -115,7 +115,7 @@ class ExportedFilter:
     @staticmethod
     def _unpack(vector: np.ndarray, fields) -> dict[str, np.ndarray]:
         lead = vector.shape[:-1]
-        return {name: vector[..., o: o + int(np.prod(s))].reshape(*lead, *s)
+        return {name: vector[..., o: o + int(np.prod(s))].reshape((*lead, *s))
                 for name, (o, s) in fields.items()}
 
     @staticmethod

@@ -115,7 +115,8 @@ def carry_fields(model: nets.FusionModel) -> list[dict]:
             {"name": "fusion_lstm.c", "shape": [df]},
             {"name": "fusion_lstm.h", "shape": [df]},
             {"name": "lost_s", "shape": [2], "unit": "s (position, heading)"},
-            {"name": "lost_offset", "shape": [3], "unit": "m, m, rad"}]
+            {"name": "lost_offset", "shape": [3], "unit": "m, m, rad"},
+            {"name": "unaided_s", "shape": [], "unit": "s the position has been dead-reckoned"}]
 
 
 def output_fields(r: int) -> list[dict]:
@@ -142,7 +143,7 @@ def _split(vector: chex.Array, fields: list[dict]) -> list[chex.Array]:
     """Slices of ``vector [..., W]`` per field, reshaped to the field's shape."""
     lead = vector.shape[:-1]
     return [vector[..., f["offset"]: f["offset"] + int(np.prod(f["shape"]))].reshape(
-        *lead, *f["shape"]) for f in fields]
+        (*lead, *f["shape"])) for f in fields]
 
 
 def _flatten(parts, lead: tuple[int, ...] = ()) -> chex.Array:
@@ -152,13 +153,13 @@ def _flatten(parts, lead: tuple[int, ...] = ()) -> chex.Array:
 def pack_carry(carry: jf.FilterCarry) -> chex.Array:
     """A :class:`jaxfuse.filter.FilterCarry` as the flat array the export carries."""
     return _flatten([carry.state, carry.motion_window, *carry.measurement_lstm,
-                     *carry.fusion_lstm, carry.lost_s, carry.lost_offset])
+                     *carry.fusion_lstm, carry.lost_s, carry.lost_offset, carry.unaided_s])
 
 
 def unpack_carry(model: nets.FusionModel, vector: chex.Array) -> jf.FilterCarry:
     fields, _ = _with_offsets(carry_fields(model))
-    state, window, mc, mh, fc, fh, lost_s, lost_offset = _split(vector, fields)
-    return jf.FilterCarry(state, window, (mc, mh), (fc, fh), lost_s, lost_offset)
+    state, window, mc, mh, fc, fh, lost_s, lost_offset, unaided_s = _split(vector, fields)
+    return jf.FilterCarry(state, window, (mc, mh), (fc, fh), lost_s, lost_offset, unaided_s)
 
 
 def pack_cycles(cycles: schema.Cycles) -> tuple[chex.Array, chex.Array]:

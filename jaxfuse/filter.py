@@ -8,9 +8,10 @@ One cycle (Fig. 3 of the paper):
    (:func:`jaxfuse.physics.rollout`).
 3. MeasurementNet and the classifier read the epoch; FusionNet reads R_n, the last m
    motion features (a window carried across cycles, so any R works, also R < m), the
-   normalised innovation (and its size, :func:`jaxfuse.nets.innovation_features`) and its
-   hidden state, and the gated update gives X_upd. A fix with latency (data:
-   ``gnss.latency``, per epoch) is compared with the prediction at its measurement time
+   normalised innovation (and its size and the prediction's time without a fix,
+   :func:`jaxfuse.nets.innovation_features`, :func:`unaided_clock`) and its hidden
+   state, and the gated update gives X_upd. A fix with latency (data: ``gnss.latency``,
+   per epoch) is compared with the prediction at its measurement time
    (:func:`jaxfuse.schema.state_at_fix`) and its innovation corrects X_pred; with no
    latency this is the paper's r = z - H X_pred.
 
@@ -69,6 +70,8 @@ class FilterCarry(NamedTuple):
       lost_s: ``[2]`` seconds for which the fixes have consistently disagreed with the
         position (index 0) and the heading (1) while the gains refused them.
       lost_offset: ``[3]`` the last refused innovation of x, y and psi.
+      unaided_s: ``[]`` seconds the position has run on the motion model alone
+        (:func:`unaided_clock`).
     """
 
     state: chex.Array
@@ -77,6 +80,7 @@ class FilterCarry(NamedTuple):
     fusion_lstm: LstmCarry
     lost_s: chex.Array
     lost_offset: chex.Array
+    unaided_s: chex.Array
 
 
 class FilterOutputs(NamedTuple):
@@ -121,8 +125,12 @@ def init_params(model: FusionModel, rng: chex.PRNGKey) -> chex.ArrayTree:
     return model.init(rng, jnp.zeros(schema.IMU_DIM), jnp.zeros(schema.CHASSIS_DIM), gnss)
 
 
-def init_carry(model: FusionModel, initial_state: chex.Array) -> FilterCarry:
-    """The carry of a filter starting at ``initial_state`` ``[..., 4]`` (zeros elsewhere)."""
+def init_carry(model: FusionModel, initial_state: chex.Array,
+               unaided_s: chex.Array | float = 0.0) -> FilterCarry:
+    """The carry of a filter starting at ``initial_state`` ``[..., 4]`` (zeros elsewhere).
+
+    ``unaided_s`` ``[...]``: how long that state has been dead-reckoned (0: it was just
+    measured; a filter started from a position known to be stale passes its age)."""
     batch = initial_state.shape[:-1]
     return FilterCarry(
         state=jnp.asarray(initial_state, jnp.float32),
@@ -131,7 +139,21 @@ def init_carry(model: FusionModel, initial_state: chex.Array) -> FilterCarry:
         fusion_lstm=model.initial_lstm_carry(model.fusion_lstm, batch),
         lost_s=jnp.zeros((*batch, 2)),
         lost_offset=jnp.zeros((*batch, 3)),
+        unaided_s=jnp.broadcast_to(jnp.asarray(unaided_s, jnp.float32), batch),
     )
+
+
+def unaided_clock(unaided_s: chex.Array, position_gain: chex.Array) -> chex.Array:
+    """Seconds the position has run on the motion model alone, after an update that
+    applied ``position_gain`` ``[2]`` of the x and y innovations (0 where nothing was
+    measured, 1 for a reset) to a prediction ``unaided_s`` ``[]`` old.
+
+    A proxy for what an EKF's covariance carries (not in the paper): an accepted fix
+    (gain 1) resets it, a refused or missing one lets it grow with the cycles, and a
+    steady gain w holds it near cycle_s (1 - w) / w. The gain enters without a gradient:
+    the clock is an input to FusionNet, not a path for the loss to steer it through.
+    """
+    return unaided_s * (1.0 - jax.lax.stop_gradient(jnp.mean(position_gain)))
 
 
 # Recovery when lost (not in the paper). After a long outage the dead-reckoned state can
@@ -259,7 +281,9 @@ def _update(
     z = jnp.where(from_chassis, u_hat[-1, 0], z)
     r = physics.innovation(z, reference)
     c = jnp.asarray(model.innovation_scale, jnp.float32)
-    innovation = nets.innovation_features(r, c)
+    cycle_s = jnp.sum(frames.dt)
+    unaided_s = carry.unaided_s + cycle_s
+    innovation = nets.innovation_features(r, c, unaided_s)
 
     meas_lstm, feature, logits = model.apply(
         params, carry.measurement_lstm, features.measurement_encoding, method="measure"
@@ -275,7 +299,6 @@ def _update(
         rngs=None if deterministic else {"dropout": dropout_rng},
     )
     x_upd = physics.gated_update(x_pred, o, r)  # r = 0 where nothing was measured
-    cycle_s = jnp.sum(frames.dt)
     w = jax.nn.sigmoid(o)
     reset_xy, lost_xy, offset_xy = _lost(
         carry.lost_s[0], r[:2], carry.lost_offset[:2], w[:2], from_gnss[0] & from_gnss[1],
@@ -285,6 +308,7 @@ def _update(
         RECOVERY_HEADING)
     reset = jnp.stack([reset_xy, reset_xy, False, reset_psi])
     x_upd = jnp.where(reset, physics.gated_update(x_pred, jnp.full(4, jnp.inf), r), x_upd)
+    gain = jnp.where(observed, jnp.where(reset, 1.0, w), 0.0)
 
     def hold(new, old):
         return jax.tree.map(lambda n, o_: jnp.where(available, n, o_), new, old)
@@ -297,8 +321,8 @@ def _update(
         lost_s=jnp.stack([lost_xy, lost_psi]),
         lost_offset=jnp.concatenate([jnp.where(reset_xy, 0.0, offset_xy),
                                      jnp.where(reset_psi, 0.0, offset_psi)]),
+        unaided_s=unaided_clock(unaided_s, gain[:2]),
     )
-    gain = jnp.where(observed, jnp.where(reset, 1.0, w), 0.0)
     measurement = jnp.where(observed, z, jnp.nan)
     return next_carry, FilterOutputs(predicted, x_upd, logits, gain, measurement)
 

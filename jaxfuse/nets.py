@@ -185,7 +185,8 @@ class FusionNet(nn.Module):
     """``eq:fusion_net``: o_n = F(R_n, Q window, tilde r_n, V_{n-1}).
 
     Beside tilde r_n it reads the innovation's size on a log scale
-    (:func:`jaxfuse.physics.innovation_size`), which tanh saturates away.
+    (:func:`jaxfuse.physics.innovation_size`), which tanh saturates away, and how long the
+    prediction has gone without a fix (:func:`innovation_features`).
 
     A one-layer MLP encoder, an LSTM and a three-layer MLP decoder (two hidden layers and
     the output layer). The encoder's dense layer over [R_n, window, tilde r_n] is held as
@@ -202,7 +203,7 @@ class FusionNet(nn.Module):
     dropout: float
     gain_logit_init: float
     window_size: int  # m * F: the flattened window's width
-    step_inputs: int  # Dm + 8: R_n, tilde r_n and the innovation's size
+    step_inputs: int  # Dm + 9: R_n and the innovation features
 
     def setup(self):
         fan_in = self.window_size + self.step_inputs
@@ -229,7 +230,7 @@ class FusionNet(nn.Module):
 
     def step(self, carry: LstmCarry, x: chex.Array, projected_window: chex.Array,
              deterministic: bool) -> tuple[LstmCarry, chex.Array]:
-        """x: ``[..., Dm + 8]`` = [R_n, innovation features]; returns (carry, o ``[..., 4]``)."""
+        """x: ``[..., Dm + 9]`` = [R_n, innovation features]; returns (carry, o ``[..., 4]``)."""
         hidden = nn.relu(self.step_block(x) + projected_window)
         hidden = self.encoder_dropout(hidden, deterministic)
         carry, h = self.cell(carry, hidden)
@@ -335,7 +336,7 @@ class FusionModel(nn.Module):
         deterministic: bool = True,
     ):
         """FusionNet: (carry, R ``[..., Dm]``, projected window ``[..., encoder]``, the
-        innovation features ``[..., 8]`` of :func:`innovation_features`) -> (carry, o
+        innovation features ``[..., 9]`` of :func:`innovation_features`) -> (carry, o
         ``[..., 4]``)."""
         x = jnp.concatenate([measurement_feature, innovation_features], axis=-1)
         return self.fusion_net.step(carry, x, projected_window, deterministic)
@@ -362,14 +363,22 @@ class FusionModel(nn.Module):
         return zeros, zeros
 
 
-INNOVATION_FEATURES = 2 * schema.STATE_DIM
+INNOVATION_FEATURES = 2 * schema.STATE_DIM + 1
 
 
-def innovation_features(r: chex.Array, c: chex.Array) -> chex.Array:
+def innovation_features(r: chex.Array, c: chex.Array, unaided_s: chex.Array) -> chex.Array:
     """What FusionNet reads of the innovation r ``[..., 4]``: tilde r = tanh(r / c)
-    (``eq:inno``) and log(1 + |r| / c), ``[..., 8]``."""
+    (``eq:inno``), log(1 + |r| / c), and log(1 + unaided_s / 1 s), ``[..., 9]``.
+
+    ``unaided_s`` ``[...]`` is how long the prediction has run on the motion model alone
+    (:func:`jaxfuse.filter.unaided_clock`). An EKF weighs an innovation against its
+    prediction's covariance, which grows through an outage, so after a tunnel its gate
+    opens to the fixes that re-acquire; FusionNet without it cannot tell a fix 40 m off
+    after 2 min of dead reckoning (take it) from one 40 m off in open sky (refuse it).
+    """
     return jnp.concatenate(
-        [physics.normalize_innovation(r, c), physics.innovation_size(r, c)], axis=-1
+        [physics.normalize_innovation(r, c), physics.innovation_size(r, c),
+         jnp.log1p(jnp.maximum(unaided_s, 0.0))[..., None]], axis=-1
     )
 
 

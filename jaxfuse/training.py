@@ -12,6 +12,10 @@
   call ``jax.distributed.initialize()`` before :func:`train_and_evaluate` (each host then
   sees the global mesh through ``jax.devices()``; the batch size must divide by the
   device count) and feed each host its slice of the batch.
+* Validation and ``WORKDIR/best`` use an exponential moving average of the parameters
+  (``config.train.average_decay``, :func:`average_params`): at the paper's learning rate
+  the parameters of successive checkpoints differ in validation loss by tens of percent,
+  so picking the best single step is a lottery that the average mostly removes.
 * Everything a run does is a function of ``(config, step)``: the order of segments in an
   epoch comes from ``(seed, stage, epoch)`` and the dropout key from ``(seed, step)``. So
   a checkpoint holds parameters, optimiser state and the step (which is the data position
@@ -50,11 +54,28 @@ STAGES = (("short", "train_short", "short_epochs"), ("long", "train_long", "long
 
 
 class TrainState(NamedTuple):
-    """Parameters, optimiser state and the global step (the data position and RNG state)."""
+    """Parameters, optimiser state, the parameters' moving average (``optax.ema``'s
+    state, see :func:`average_params`) and the global step (the data position and RNG
+    state)."""
 
     step: chex.Array
     params: chex.ArrayTree
     opt_state: chex.ArrayTree
+    average: optax.EmaState
+
+
+def init_state(params: chex.ArrayTree, optimizer: optax.GradientTransformation) -> TrainState:
+    """The train state at step 0 from ``params``."""
+    return TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params),
+                      optax.ema(0.0).init(params))
+
+
+def average_params(state: TrainState, decay: float) -> chex.ArrayTree:
+    """The debiased exponential moving average of the parameters over the steps so far
+    (``decay`` as trained with; 0: the current parameters)."""
+    if decay == 0.0:
+        return state.params
+    return optax.tree.bias_correction(state.average.ema, decay, state.average.count)
 
 
 class Plan(NamedTuple):
@@ -65,8 +86,10 @@ class Plan(NamedTuple):
     batch: int
 
 
-# The config.train fields make_optimizer reads (what its compiled steps depend on).
-OPTIMIZER_FIELDS = ("learning_rate", "warmup_steps", "grad_clip_norm", "weight_decay")
+# The config.train fields the compiled train step depends on (make_optimizer's and the
+# parameters' moving average).
+OPTIMIZER_FIELDS = ("learning_rate", "warmup_steps", "grad_clip_norm", "weight_decay",
+                    "average_decay")
 
 
 def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
@@ -86,11 +109,12 @@ def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
 
 
 def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=None,
-                 start_state=None):
+                 start_state=None, unaided_s=0.0):
     """:class:`jaxfuse.losses.LossTerms` of the filter on one segment, started from
-    ``start_state`` ``[4]`` (default: the truth, ``drive.initial_state``)."""
+    ``start_state`` ``[4]`` (default: the truth, ``drive.initial_state``) dead-reckoned
+    for ``unaided_s`` seconds."""
     start = drive.initial_state if start_state is None else start_state
-    carry = jf.init_carry(model, start)
+    carry = jf.init_carry(model, start, unaided_s)
     _, out = jf.run(model, params, carry, schema.drive_cycles(drive), dropout_rng)
     return losses.total_loss(
         out.predicted, out.updated, out.validity_logits, drive, loss_config, out.gain, start,
@@ -99,23 +123,26 @@ def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=No
 
 
 def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None,
-               starts=None):
-    """Mean :class:`LossTerms` over a batch of segments (leading axis); ``starts``
-    ``[B, 4]``: the filters' initial states (default: the truth)."""
+               starts: augment.Starts | None = None):
+    """Mean :class:`LossTerms` over a batch of segments (leading axis); ``starts``: the
+    filters' initial states (default: the truth, just measured)."""
     size = batch.truth.shape[0]
     keys = None if dropout_rng is None else jax.random.split(dropout_rng, size)
-    starts = batch.initial_state if starts is None else starts
+    if starts is None:
+        starts = augment.Starts(batch.initial_state, jnp.zeros(size))
     terms = jax.vmap(
-        lambda drive, key, start: segment_loss(model, params, drive, loss_config, key, start)
+        lambda drive, key, start: segment_loss(model, params, drive, loss_config, key, *start)
     )(batch, keys, starts)
     return jax.tree.map(jnp.mean, terms)
 
 
 def make_train_step(model, optimizer, loss_config, seed: int,
-                    augment_config: ml_collections.ConfigDict | None = None):
+                    augment_config: ml_collections.ConfigDict | None = None,
+                    average_decay: float = 0.0):
     """``train_step(state, batch) -> (state, LossTerms)``, jitted; dropout on, and the
     receiver's reports randomised (:mod:`jaxfuse.augment`) unless ``augment_config`` is
-    None."""
+    None; the parameters' moving average decays by ``average_decay`` per step."""
+    averaging = optax.ema(average_decay)
 
     def train_step(state: TrainState, batch: schema.Drive):
         rng = jax.random.fold_in(jax.random.key(seed), state.step)
@@ -131,7 +158,8 @@ def make_train_step(model, optimizer, loss_config, seed: int,
         grads, terms = jax.grad(loss_fn, has_aux=True)(state.params)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        return TrainState(state.step + 1, params, opt_state), terms
+        _, average = averaging.update(params, state.average)
+        return TrainState(state.step + 1, params, opt_state, average), terms
 
     return jax.jit(train_step, donate_argnums=0)
 
@@ -159,7 +187,7 @@ def compiled_steps(config: ml_collections.ConfigDict, total_steps: int):
         optimizer = make_optimizer(config.train, total_steps)
         _COMPILED[key] = (model, optimizer,
                           make_train_step(model, optimizer, config.loss, config.seed,
-                                          config.augment),
+                                          config.augment, config.train.average_decay),
                           make_eval_loss(model, config.loss))
         while len(_COMPILED) > _COMPILED_KEEP:
             _COMPILED.pop(next(iter(_COMPILED)))
@@ -531,7 +559,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     model, optimizer, train_step, eval_loss = compiled_steps(config, total_steps)
     params = (jf.init_params(model, jax.random.key(config.seed)) if init_params is None
               else jax.tree.map(jnp.asarray, init_params))
-    state = TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params))
+    state = init_state(params, optimizer)
     latest, best = _checkpoint_managers(workdir, config)
     found = _restore_verified(latest, ocp.args.StandardRestore(state), state, "state",
                               lambda s: s)
@@ -576,9 +604,11 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
                     "model_config": _plain(config.model.to_dict()),
                     "data_sha256": data_digest}
             _save(latest, done, state, meta)
-            val = float(eval_loss(state.params, validation).total)
+            # best/ holds the averaged parameters as its params: what evaluation restores.
+            averaged = state._replace(params=average_params(state, tc.average_decay))
+            val = float(eval_loss(averaged.params, validation).total)
             if done not in best_steps:
-                _save(best, done, state, meta, metrics={"validation_loss": val})
+                _save(best, done, averaged, meta, metrics={"validation_loss": val})
             writer.write(done, {"validation_loss": val})
         bar.update(1)
     bar.close()

@@ -41,9 +41,27 @@ def test_outliers_are_far_and_claim_good_flags_where_reported():
 
 def test_starts_are_off_the_truth_by_the_configured_spread():
     initial = jnp.zeros((4000, 4))
-    starts = np.asarray(augment.perturbed_starts(initial, jax.random.key(2),
-                                                 (2.0, 2.0, 0.3, 0.03)))
-    np.testing.assert_allclose(starts.std(0), [2.0, 2.0, 0.3, 0.03], rtol=0.06)
+    starts = augment.perturbed_starts(initial, jax.random.key(2), (2.0, 2.0, 0.3, 0.03))
+    np.testing.assert_allclose(np.asarray(starts.state).std(0), [2.0, 2.0, 0.3, 0.03],
+                               rtol=0.06)
+    np.testing.assert_array_equal(starts.unaided_s, 0.0)
+
+
+def test_starts_after_an_outage_are_as_old_and_as_far_off_as_configured():
+    """A third of the starts have dead-reckoned 10 to 100 s, their error growing with it."""
+    initial = jnp.zeros((20000, 4))
+    rate = (0.3, 0.3, 0.0, 0.002)
+    starts = augment.perturbed_starts(initial, jax.random.key(4), (2.0, 2.0, 0.3, 0.03),
+                                      1 / 3, (10.0, 100.0), rate)
+    age, state = np.asarray(starts.unaided_s), np.asarray(starts.state)
+    after = age > 0
+    assert abs(after.mean() - 1 / 3) < 0.02
+    assert age[after].min() >= 10.0 - 1e-4 and age[after].max() <= 100.0 + 1e-3
+    np.testing.assert_allclose(np.median(np.log(age[after])), np.log(np.sqrt(1000.0)),
+                               atol=0.05)  # log-uniform: the median is the geometric mean
+    normalised = state[after] / (np.array([2.0, 2.0, 0.3, 0.03]) + np.outer(age[after], rate))
+    np.testing.assert_allclose(normalised.std(0), 1.0, rtol=0.06)
+    np.testing.assert_allclose(state[~after].std(0), [2.0, 2.0, 0.3, 0.03], rtol=0.06)
 
 
 def test_augmentation_is_a_function_of_the_key():

@@ -117,6 +117,21 @@ def test_missing_epoch_skips_the_fix_and_holds_lstms(model, params, drive):
     assert not np.allclose(final.motion_window, carry.motion_window)  # motion still advances
 
 
+def test_unaided_clock_grows_without_fixes_and_shrinks_by_the_gain(model, zero_params, drive):
+    """The clock FusionNet reads: + the cycle's seconds, then x (1 - the position gain
+    applied); with zero networks the gain is 1/2 on every fix and 0 without one."""
+    start = jf.init_carry(model, jnp.asarray(drive.initial_state), 30.0)
+    final, out = jf.make_run(model)(zero_params, start, schema.drive_cycles(drive))
+    dt = np.asarray(schema.drive_cycles(drive).frames.dt).sum(-1)
+    available = np.asarray(drive.gnss.available)
+    assert not available.all() and available.any()
+    np.testing.assert_allclose(np.asarray(out.gain)[:, :2], 0.5 * available[:, None] * [1, 1])
+    expected = 30.0
+    for n in range(dt.shape[0]):
+        expected = (expected + dt[n]) * (0.5 if available[n] else 1.0)
+    np.testing.assert_allclose(final.unaided_s, expected, rtol=1e-5)
+
+
 def test_unmeasured_component_is_not_corrected(model, params, drive):
     z = np.array(drive.gnss.z)
     available = np.ones_like(drive.gnss.available)

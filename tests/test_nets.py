@@ -22,8 +22,8 @@ def test_parameter_shapes_follow_the_paper_structure(model, params):
     # The encoder's one dense layer, as its window block and the rest; then the decoder.
     window_in = fusion["window_block"]["kernel"].shape[0]
     step_in = fusion["step_block"]["kernel"].shape[0]
-    # [R_n, window, tilde r_n, log(1 + |r| / c)]
-    assert window_in + step_in == model.measurement_lstm + 20 * model.motion_feature_dim + 8
+    # [R_n, window, tilde r_n, log(1 + |r| / c), log(1 + unaided_s)]
+    assert window_in + step_in == model.measurement_lstm + 20 * model.motion_feature_dim + 9
     assert "bias" not in fusion["window_block"]
     assert len(fusion["decoder_mlp"]) == 2 and "cell" in fusion
     assert fusion["output"]["kernel"].shape[-1] == 4  # o
@@ -35,7 +35,7 @@ def test_split_encoder_equals_one_dense_layer_over_the_concatenation(model, para
     rng = np.random.default_rng(0)
     feature = rng.normal(size=model.measurement_lstm).astype(np.float32)
     window = rng.normal(size=(20, model.motion_feature_dim)).astype(np.float32)
-    r = rng.normal(size=8).astype(np.float32)  # the innovation features
+    r = rng.normal(size=nets.INNOVATION_FEATURES).astype(np.float32)  # innovation features
     kernel = np.concatenate([fusion["step_block"]["kernel"][: model.measurement_lstm],
                              fusion["window_block"]["kernel"],
                              fusion["step_block"]["kernel"][model.measurement_lstm :]])
@@ -57,7 +57,8 @@ def test_untrained_model_is_dead_reckoning_with_configured_gain(model):
     window = model.apply(params, jnp.ones((20, model.motion_feature_dim)),
                          method="project_window")
     _, o = model.apply(
-        params, carry, jnp.ones(model.measurement_lstm), window, jnp.ones(8), method="fuse"
+        params, carry, jnp.ones(model.measurement_lstm), window,
+        jnp.ones(nets.INNOVATION_FEATURES), method="fuse",
     )
     np.testing.assert_allclose(o, model.gain_logit_init)
 

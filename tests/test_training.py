@@ -119,7 +119,7 @@ _MULTI_DEVICE = textwrap.dedent(
         mesh = training.data_mesh(jax.devices()[:n])
         params = jf.init_params(model, jax.random.key(0))
         state = training.replicate(
-            training.TrainState(np.int32(0), params, optimizer.init(params)), mesh)
+            training.init_state(params, optimizer), mesh)
         step = training.make_train_step(model, optimizer, config.loss, 0)
         losses = []
         for _ in range(3):

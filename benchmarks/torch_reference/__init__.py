@@ -17,8 +17,9 @@ their presence flags, the control u = [chassis speed, chassis forward accelerati
 yaw rate], the closed-form rollout of ``eq:pred_ctra``, the carried window of the last m
 motion features, the fix compared with the state at its measurement time (each epoch's
 ``gnss.latency``, interpolated between the cycle's states as ``schema.state_at_fix``
-does), the innovation features FusionNet reads (tanh(r / c) and log(1 + |r| / c)) and
-the gated update, with the same handling of absent data (epochs with no message, and
+does), the innovation features FusionNet reads (tanh(r / c), log(1 + |r| / c) and
+log(1 + the seconds the position has gone without a fix, ``jf.unaided_clock``)) and the
+gated update, with the same handling of absent data (epochs with no message, and
 fixes whose flags deny geometry, ``schema.usable``, hold both LSTMs and their fix is not
 used; NaN components of z give zero innovation and gain 0). Where no usable GNSS speed
 exists the chassis measures the speed (the cycle's last corrected control speed, against

@@ -91,10 +91,12 @@ def gated_update(x_pred: torch.Tensor, o: torch.Tensor, r: torch.Tensor) -> torc
     return _with_wrapped_heading(x_pred + torch.sigmoid(o) * r)
 
 
-def innovation_features(r: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
-    """What FusionNet reads of the innovation (``nets.innovation_features``): tanh(r / c)
-    and log(1 + |r| / c), ``[..., 4] -> [..., 8]``."""
-    return torch.cat([torch.tanh(r / c), torch.log1p(r.abs() / c)], dim=-1)
+def innovation_features(r: torch.Tensor, c: torch.Tensor, unaided_s: torch.Tensor
+                        ) -> torch.Tensor:
+    """What FusionNet reads of the innovation (``nets.innovation_features``): tanh(r / c),
+    log(1 + |r| / c) and log(1 + unaided_s), ``[..., 4], [...] -> [..., 9]``."""
+    return torch.cat([torch.tanh(r / c), torch.log1p(r.abs() / c),
+                      torch.log1p(unaided_s.clamp(min=0.0))[..., None]], dim=-1)
 
 
 def control_from_frames(frames: schema.SensorFrames) -> torch.Tensor:
@@ -340,7 +342,7 @@ class TorchFusionModel(nn.Module):
     def fuse(self, carry, feature: torch.Tensor, window: torch.Tensor,
              innovation: torch.Tensor):
         """FusionNet on R ``[..., Dm]``, the window ``[..., m, F]`` and the innovation
-        features ``[..., 8]`` (:func:`innovation_features`)."""
+        features ``[..., 9]`` (:func:`innovation_features`)."""
         x = torch.cat([feature, window.flatten(-2), innovation], dim=-1)
         return self.fusion_net(carry, x)
 
@@ -410,8 +412,9 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     at its measurement time, the chassis speed's against X_pred where no usable GNSS speed
     exists, networks, gated update (every cycle; zero innovation where nothing was
     measured), the recovery when lost (:func:`_lost`: fixes refused with a consistent
-    innovation for ``jf.RECOVERY_S`` reset x, y or psi to them, gain 1 there); epochs
-    that are not usable hold both LSTMs and leave the recovery clocks alone.
+    innovation for ``jf.RECOVERY_S`` reset x, y or psi to them, gain 1 there), and the
+    clock of unaided time (``jf.unaided_clock``); epochs that are not usable hold both
+    LSTMs and leave the recovery clocks alone.
 
     Returns:
       (the next :class:`jaxfuse.filter.FilterCarry`, :class:`jaxfuse.filter.FilterOutputs`).
@@ -432,14 +435,15 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     z = torch.where(from_gnss, p.z, reference)  # unobserved components: zero innovation
     z = torch.where(from_chassis, p.u_hat[..., -1, 0:1], z)
     r = state_difference(z, reference)
-    innovation = innovation_features(r, tm.innovation_scale)
+    cycle_s = p.dt.sum(-1)
+    unaided_s = carry.unaided_s + cycle_s
+    innovation = innovation_features(r, tm.innovation_scale, unaided_s)
 
     measurement_lstm, feature, logits = tm.measure(carry.measurement_lstm, p.measurement_input)
     fusion_lstm, o = tm.fuse(carry.fusion_lstm, feature, window, innovation)
     x_upd = gated_update(x_pred, o, r)  # r = 0 where nothing was measured
     # Recovery when lost (jf._lost): fixes refused for RECOVERY_S with a consistent
     # innovation reset x, y or psi to them (the gated update with an infinite logit).
-    cycle_s = p.dt.sum(-1)
     w = torch.sigmoid(o)
     reset_xy, lost_xy, offset_xy = _lost(
         carry.lost_s[..., 0], r[..., :2], carry.lost_offset[..., :2], w[..., :2],
@@ -449,6 +453,7 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
         from_gnss[..., _HEADING], cycle_s, jf.RECOVERY_HEADING)
     reset = torch.stack([reset_xy, reset_xy, torch.zeros_like(reset_xy), reset_psi], dim=-1)
     x_upd = torch.where(reset, gated_update(x_pred, torch.full_like(o, math.inf), r), x_upd)
+    gain = torch.where(observed, torch.where(reset, 1.0, w), 0.0)
 
     def hold(new, old):
         return tuple(torch.where(available, n, o_) for n, o_ in zip(new, old, strict=True))
@@ -461,8 +466,9 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
         lost_s=torch.stack([lost_xy, lost_psi], dim=-1),
         lost_offset=torch.cat([torch.where(reset_xy[..., None], 0.0, offset_xy),
                                torch.where(reset_psi[..., None], 0.0, offset_psi)], dim=-1),
+        # jf.unaided_clock: the share of the position innovation applied resets it.
+        unaided_s=unaided_s * (1.0 - gain[..., :2].detach().mean(-1)),
     )
-    gain = torch.where(observed, torch.where(reset, 1.0, w), 0.0)
     measurement = torch.where(observed, z, torch.nan)
     return next_carry, jf.FilterOutputs(predicted, x_upd, logits, gain, measurement)
 
@@ -473,7 +479,7 @@ def init_carry(tm: TorchFusionModel, initial_state: torch.Tensor) -> jf.FilterCa
     batch = state.shape[:-1]
 
     def zeros(*shape):
-        return torch.zeros(*batch, *shape, device=state.device)
+        return torch.zeros((*batch, *shape), device=state.device)
 
     return jf.FilterCarry(
         state=state,
@@ -482,6 +488,7 @@ def init_carry(tm: TorchFusionModel, initial_state: torch.Tensor) -> jf.FilterCa
         fusion_lstm=(zeros(tm.fusion_net.cell.hidden_size),) * 2,
         lost_s=zeros(2),
         lost_offset=zeros(3),
+        unaided_s=zeros(),
     )
 
 
@@ -489,7 +496,8 @@ def carry_from_jaxfuse(carry: jf.FilterCarry, device: torch.device | str = "cpu"
                        ) -> jf.FilterCarry:
     """A jaxfuse :class:`jaxfuse.filter.FilterCarry` (jax or numpy arrays) as the
     reference's (torch tensors, the same dtypes), every field: state, motion window, both LSTM
-    carries (c, h) and the recovery clocks (lost_s, lost_offset). A handed-over filter
+    carries (c, h), the recovery clocks (lost_s, lost_offset) and the unaided clock
+    (unaided_s). A handed-over filter
     continues exactly where the other one was, a half-counted recovery included."""
     return to_torch(jf.FilterCarry(*carry), device)  # a carry of fewer fields fails
 
