@@ -78,3 +78,21 @@ def test_a_damaged_export_is_refused(tmp_path, shipped):
     (folder / "params.msgpack").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="damaged"):
         pretrained.load(folder)
+
+
+def test_a_start_known_to_be_stale_takes_the_first_fixes(shipped):
+    """Started 40 m off, as after a tunnel: told that the state is two minutes old
+    (the unaided clock), the shipped model takes the first fixes within a second; told it
+    was just measured, it refuses them as wild ones until the recovery rule resets it."""
+    model, params, run = shipped
+    drive = _rtk(synthetic_drive(NUM_CYCLES, seed=9), np.random.default_rng(2))
+    start = np.asarray(drive.initial_state).copy()
+    start[:2] += [28.0, -28.0]
+    truth = np.asarray(schema.epoch_truth(drive))[:, :2]
+    errors = {}
+    for age in (0.0, 120.0):
+        carry = jf.init_carry(model, jnp.asarray(start), age)
+        out = run(params, carry, schema.drive_cycles(drive))[1]
+        errors[age] = np.hypot(*(np.asarray(out.updated)[:, :2] - truth).T)
+    assert errors[120.0][5] < 5.0, errors[120.0][:10]
+    assert errors[0.0][5] > 20.0, errors[0.0][:10]
