@@ -100,7 +100,7 @@ def get_augment_config() -> ml_collections.ConfigDict:
     a.initial_error_std = (2.0, 2.0, 0.3, 0.03)
     # A quarter of the segments start as after an outage of 2 s to 3 min (tunnels run
     # minutes): dead reckoning on MEMS gyros and CAN speed drifts about 0.3 m per second
-    # of outage and 0.1 deg/s (the tuned EKF reaches 98 m after the trip's 158 s tunnel).
+    # of outage and 0.09 deg/s (the tuned EKF ends the trip's 176 s tunnel 97 m off).
     a.outage_start_prob = 0.25
     a.outage_start_s = (2.0, 180.0)
     a.outage_error_rate = (0.3, 0.3, 0.0, 0.0015)
