@@ -30,6 +30,6 @@ def get_config():
     t.long_epochs = 4
     t.checkpoint_every = 25
     config.logs.sim_share = 0.25
-    config.loss.gain_weight = 0.0
+    config.loss.gain_weight = (0.0,) * 4
     config.loss.validity_weight = 0.1
     return config

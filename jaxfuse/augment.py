@@ -26,8 +26,12 @@ simulated or logged data set shows too rarely; training makes both common:
   truth, but every training segment begins there; over 5 s, dead reckoning from the
   truth beats all but perfect fixes, which teaches gains that trust no receiver. Each
   segment's filter starts ``initial_error_std`` (x, y, v, psi) away from the truth, so
-  the first epochs already reward using the fixes. The losses still compare with the
-  truth.
+  the first epochs already reward using the fixes, and is told its start is
+  ``perturbed_start_age_s`` old. The losses still compare with the truth.
+* **Starts known to be exact.** A share ``exact_start_prob`` starts at the truth with
+  an unaided clock of 0, as the evaluations start every filter (the tuned EKF is told
+  so by its 0.1 m initial std), so the clock's 0 means a start that is known, and a
+  filter given one can trust it over the first noisy fixes as the EKF does.
 * **Starts after an outage.** A filter leaving a tunnel has dead-reckoned for minutes
   and may be tens of metres and a few degrees off; the first fixes that re-acquire are
   right and must be taken, although in open sky an innovation that size marks a wild
@@ -170,18 +174,32 @@ def perturbed_starts(initial_state: chex.Array, key: chex.PRNGKey,
                      outage_prob: float = 0.0,
                      outage_s: tuple[float, float] = (1.0, 1.0),
                      outage_error_rate: tuple[float, float, float, float] = (0.0,) * 4,
+                     exact_prob: float = 0.0,
+                     perturbed_age_s: float = 0.0,
                      ) -> Starts:
-    """Filter starts: the true initial states ``[B, 4]`` plus normal errors of ``std``
-    (m, m, m/s, rad), heading wrapped; with probability ``outage_prob`` a segment starts
-    after an outage of log-uniform length in ``outage_s`` (s), its error std grown by
-    ``outage_error_rate`` (per second) times that length."""
-    noise_key, outage_key, length_key = jax.random.split(key, 3)
+    """Filter starts for the true initial states ``[B, 4]``, of three kinds.
+
+    * With probability ``outage_prob``, after an outage of log-uniform length in
+      ``outage_s`` (s): that is its ``unaided_s``, and its error std is ``std`` plus
+      ``outage_error_rate`` (per second) times that length.
+    * With probability ``exact_prob``, at the truth with ``unaided_s`` 0: a start as
+      certain as the tuned EKF's initial covariance (0.1 m) says its own is.
+    * Otherwise off the truth by normal errors of ``std`` (m, m, m/s, rad), said to be
+      ``perturbed_age_s`` old.
+
+    Headings are wrapped."""
+    noise_key, kind_key, length_key = jax.random.split(key, 3)
     batch = initial_state.shape[:-1]
     lo, hi = jnp.log(jnp.asarray(outage_s, jnp.float32))
     length = jnp.exp(lo + (hi - lo) * jax.random.uniform(length_key, batch))
-    unaided_s = jnp.where(jax.random.uniform(outage_key, batch) < outage_prob, length, 0.0)
+    kind = jax.random.uniform(kind_key, batch)
+    after_outage = kind < outage_prob
+    exact = ~after_outage & (kind < outage_prob + exact_prob)
+    unaided_s = jnp.where(after_outage, length, jnp.where(exact, 0.0, perturbed_age_s))
     scale = (jnp.asarray(std, jnp.float32)
-             + jnp.asarray(outage_error_rate, jnp.float32) * unaided_s[..., None])
+             + jnp.asarray(outage_error_rate, jnp.float32)
+             * jnp.where(after_outage, length, 0.0)[..., None])
+    scale = jnp.where(exact[..., None], 0.0, scale)
     start = initial_state + jax.random.normal(noise_key, initial_state.shape) * scale
     start = start.at[..., 3].set(jnp.mod(start[..., 3] + jnp.pi, 2.0 * jnp.pi) - jnp.pi)
     return Starts(start, unaided_s)
@@ -202,5 +220,6 @@ def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
                            tuple(config.outlier_range_m), config.outlier_good_flags)
     starts = perturbed_starts(batch.initial_state, start_key, tuple(config.initial_error_std),
                               config.outage_start_prob, tuple(config.outage_start_s),
-                              tuple(config.outage_error_rate))
+                              tuple(config.outage_error_rate), config.exact_start_prob,
+                              config.perturbed_start_age_s)
     return batch._replace(gnss=gnss), starts

@@ -129,8 +129,10 @@ def init_carry(model: FusionModel, initial_state: chex.Array,
                unaided_s: chex.Array | float = 0.0) -> FilterCarry:
     """The carry of a filter starting at ``initial_state`` ``[..., 4]`` (zeros elsewhere).
 
-    ``unaided_s`` ``[...]``: how long that state has been dead-reckoned (0: it was just
-    measured; a filter started from a position known to be stale passes its age)."""
+    ``unaided_s`` ``[...]``: how long that state has been dead-reckoned. 0 says the start
+    is known exactly (training starts a quarter of its segments so, at the truth); a start
+    from one GNSS fix is metres off and should pass a few seconds (training pairs 7 s with
+    a 2 m error); one known to be stale passes its age."""
     batch = initial_state.shape[:-1]
     return FilterCarry(
         state=jnp.asarray(initial_state, jnp.float32),

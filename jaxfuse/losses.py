@@ -25,7 +25,7 @@ class LossTerms(NamedTuple):
     relative: chex.Array  # sum_k d_k
     validity: chex.Array  # sum_n e_n
     absolute: chex.Array  # sum_n f_n
-    gain: chex.Array  # sum_n of gain_validity_loss (weight 0 in the paper's loss)
+    gain: chex.Array  # sum_n of gain_validity_loss, weighted (not in the paper's loss)
 
 
 def _weighted_huber(error: chex.Array, weights: chex.Array, delta: float) -> chex.Array:
@@ -100,28 +100,30 @@ def validity_loss(logits: chex.Array, labels: chex.Array, available: chex.Array)
     return jnp.where(available, ce, 0.0)
 
 
-def gain_validity_loss(gain: chex.Array, labels: chex.Array, measured: chex.Array):
+def gain_validity_loss(gain: chex.Array, labels: chex.Array, measured: chex.Array,
+                       weights: chex.Array | float = 1.0):
     """Cross entropy of the gain w against the validity of each measured component.
 
     Not in the paper. On our simulator the end-to-end loss alone drives every gain to
     one constant near zero early in training (5 s from the truth, dead reckoning beats
     all but perfect fixes, and one accepted garbage fix costs as much as hundreds of good
     ones), after which the saturated sigmoid no longer learns. Supervising w towards the
-    paper's own validity labels keeps the gain input-dependent; its weight is
-    ``config.loss.gain_weight`` (0 gives the paper's loss).
+    paper's own validity labels keeps the gain input-dependent; its weights per
+    component are ``config.loss.gain_weight`` (0 gives the paper's loss).
 
     Args:
       gain: ``[N, 4]`` w = sigmoid(o); labels: ``[N, 3]`` from :func:`validity_labels`
         of the measurements the update used (position, speed, heading); measured:
-        ``[N, 4]`` bool, the components a measurement corrected.
+        ``[N, 4]`` bool, the components a measurement corrected; weights: ``[4]`` or a
+        scalar, each component's weight.
 
     Returns:
-      ``[N]``, zero where nothing was measured.
+      ``[N]`` the weighted sum over components, zero where nothing was measured.
     """
     target = jnp.stack([labels[:, 0], labels[:, 0], labels[:, 1], labels[:, 2]], axis=-1)
     w = jnp.clip(gain, 1e-6, 1.0 - 1e-6)
     ce = -(target * jnp.log(w) + (1.0 - target) * jnp.log1p(-w))
-    return jnp.where(measured, ce, 0.0).sum(axis=-1)
+    return (jnp.where(measured, ce, 0.0) * jnp.asarray(weights, jnp.float32)).sum(axis=-1)
 
 
 def absolute_loss(
@@ -187,12 +189,12 @@ def total_loss(
         measurement = jnp.where(usable[:, None], drive.gnss.z, jnp.nan)
     g = jnp.zeros(()) if gain is None else gain_validity_loss(
         gain, validity_labels(measurement, truth_at_fixes, config.validity_thresholds),
-        jnp.isfinite(measurement)).sum()
+        jnp.isfinite(measurement), config.gain_weight).sum()
     relative, validity, absolute = d.sum(), e.sum(), f.sum()
     total = (
         config.relative_weight * relative
         + config.validity_weight * validity
         + config.absolute_weight * absolute
-        + config.gain_weight * g
+        + g
     )
     return LossTerms(total, relative, validity, absolute, g)

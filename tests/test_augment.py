@@ -103,3 +103,19 @@ def test_conventions_scale_each_segment_by_one_factor_and_keep_no_geometry():
     assert np.all(sats == np.round(sats)) and np.all(sats[:, 5] == 3.0)
     assert np.all(np.delete(sats, 5, axis=1) >= 4)
     np.testing.assert_array_equal(schema.has_geometry(out), schema.has_geometry(gnss))
+
+
+def test_exact_starts_are_at_the_truth_and_said_to_be_fresh():
+    initial = jnp.zeros((20000, 4))
+    starts = augment.perturbed_starts(initial, jax.random.key(5), (2.0, 2.0, 0.3, 0.03),
+                                      0.25, (2.0, 180.0), (0.3, 0.3, 0.0, 0.0015),
+                                      exact_prob=0.25, perturbed_age_s=7.0)
+    age, state = np.asarray(starts.unaided_s), np.asarray(starts.state)
+    exact = age == 0.0
+    assert abs(exact.mean() - 0.25) < 0.02
+    np.testing.assert_array_equal(state[exact], 0.0)
+    perturbed = age == 7.0
+    assert abs(perturbed.mean() - 0.5) < 0.02
+    np.testing.assert_allclose(state[perturbed].std(0), [2.0, 2.0, 0.3, 0.03], rtol=0.06)
+    assert age[~exact & ~perturbed].min() >= 2.0 - 1e-4
+

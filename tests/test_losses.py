@@ -88,3 +88,13 @@ def test_gain_validity_loss_hand_computed():
     loss = losses.gain_validity_loss(gain, labels, measured)
     expected = -(2 * np.log(0.9) + np.log(0.5) + np.log(0.2))
     np.testing.assert_allclose(loss, [expected, -np.log(0.7)], rtol=1e-5)
+
+
+def test_gain_validity_loss_weighs_each_component():
+    gain = jnp.array([[0.9, 0.9, 0.5, 0.2]])
+    labels = jnp.array([[1.0, 0.0, 1.0]])
+    measured = jnp.ones((1, 4), bool)
+    weights = jnp.array([0.3, 0.3, 0.03, 0.0])
+    loss = losses.gain_validity_loss(gain, labels, measured, weights)
+    expected = -(0.3 * 2 * np.log(0.9) + 0.03 * np.log(0.5))
+    np.testing.assert_allclose(loss, [expected], rtol=1e-5)

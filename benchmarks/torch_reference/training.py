@@ -106,12 +106,13 @@ def segment_losses(out: jf.FilterOutputs, drive: schema.Drive, config,
                           measured_labels[..., 1], measured_labels[..., 2]], -1)
     w = torch.clamp(out.gain, 1e-6, 1.0 - 1e-6)
     gain_ce = -(target * torch.log(w) + (1.0 - target) * torch.log1p(-w))
-    gain = torch.where(torch.isfinite(measurement), gain_ce, 0.0).sum((-2, -1))
+    gain_weight = torch.as_tensor(config.gain_weight, dtype=gain_ce.dtype).broadcast_to(4)
+    gain = (torch.where(torch.isfinite(measurement), gain_ce, 0.0) * gain_weight).sum((-2, -1))
     total = (
         config.relative_weight * relative
         + config.validity_weight * validity
         + config.absolute_weight * absolute
-        + config.gain_weight * gain
+        + gain
     )
     return losses.LossTerms(total, relative, validity, absolute, gain)
 
