@@ -96,11 +96,15 @@ class ExportedFilter:
         self._latency_range = gnss["latency"]["range"]
 
     # ---- packing -------------------------------------------------------------------
-    def init_carry(self, initial_state) -> jax.Array:
-        """The carry of a filter starting at ``initial_state`` ``[4]`` (x, y, v, psi)."""
+    def init_carry(self, initial_state, unaided_s: float = 0.0) -> jax.Array:
+        """The carry of a filter starting at ``initial_state`` ``[4]`` (x, y, v, psi),
+        dead-reckoned for ``unaided_s`` seconds (0: known exactly; a start from one GNSS
+        fix should say a few seconds; see ``jaxfuse.filter.init_carry``)."""
         carry = np.zeros(self._carry["shape"], np.float32)
-        offset, shape = _fields(self._carry)["state"]
+        fields = _fields(self._carry)
+        offset, shape = fields["state"]
         carry[offset: offset + 4] = np.asarray(initial_state, np.float32).reshape(shape)
+        carry[fields["unaided_s"][0]] = unaided_s
         return jax.device_put(carry, self.device)
 
     def unpack_carry(self, carry) -> dict[str, np.ndarray]:
