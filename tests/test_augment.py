@@ -118,4 +118,3 @@ def test_exact_starts_are_at_the_truth_and_said_to_be_fresh():
     assert abs(perturbed.mean() - 0.5) < 0.02
     np.testing.assert_allclose(state[perturbed].std(0), [2.0, 2.0, 0.3, 0.03], rtol=0.06)
     assert age[~exact & ~perturbed].min() >= 2.0 - 1e-4
-
