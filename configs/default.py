@@ -94,6 +94,10 @@ def get_augment_config() -> ml_collections.ConfigDict:
     # 1 in 5 segments looks like a logger that reports none (comma2k19's u-blox).
     a.mask_prob = 0.25
     a.all_absent_prob = 0.15
+    # Each segment's fix errors (and std) x0.4 to x2.5, position and speed/heading apart:
+    # a class of receiver spans that between makes and antennas (notes), and a receiver
+    # that reports no std shows its accuracy only through its innovations.
+    a.error_scale = (0.4, 2.5)
     # Receivers' conventions: std from an optimistic 1 sigma to a 95 % figure (x2.45 for a
     # 2-D 95 % radius); HDOP to PDOP/GDOP (about 1.5-2.5x HDOP); GPS-only to four
     # constellations (about half to twice the 18 of an open road, notes).

@@ -10,6 +10,12 @@ simulated or logged data set shows too rarely; training makes both common:
   satellites, DOP, solution type) independently with ``mask_prob``, and all of them at
   once with ``all_absent_prob``, so every pattern of absent fields is in distribution
   (input-sensor dropout, as in arXiv 2407.15512).
+* **Accuracy.** Receivers of one class still differ in how far off they are, and one
+  that reports no std says nothing of it: comma2k19's logger is decimetres off, the
+  simulator's loggers metres. Each segment's fix errors (against the truth when each fix
+  was measured) are scaled by a log-uniform factor in ``error_scale``, one for the
+  position and one for speed and heading, and its reported std with them, so the
+  network learns a receiver's accuracy from its innovations rather than from its class.
 * **Conventions.** Receivers that do report a field report it their own way: std as 1
   sigma, CEP or a 95 % figure, and more or less optimistic; HDOP, PDOP or GDOP;
   satellites of one constellation or of four. Each segment scales its std, DOP and
@@ -54,7 +60,7 @@ import jax
 import jax.numpy as jnp
 import ml_collections
 
-from jaxfuse import schema
+from jaxfuse import physics, schema
 
 # Flags a receiver claiming its best solution reports (RTK fixed, dual-antenna class).
 _GOOD_POSITION_STD = 0.02  # m
@@ -88,6 +94,32 @@ def mask_quality(gnss: schema.GnssEpochs, key: chex.PRNGKey, mask_prob: float,
             absent[:, 3, None], int(schema.SolutionType.UNKNOWN), gnss.solution_type
         ),
     )
+
+
+def scale_fix_errors(gnss: schema.GnssEpochs, truth_at_fixes: chex.Array, key: chex.PRNGKey,
+                     error_scale: tuple[float, float]) -> schema.GnssEpochs:
+    """Scale each segment's fix errors and reported std by log-uniform factors.
+
+    Args:
+      gnss: epochs ``[B, N, ...]``.
+      truth_at_fixes: ``[B, N, 4]`` the true state when each fix was measured
+        (:func:`jaxfuse.schema.fix_truth`).
+      key: PRNG key.
+      error_scale: (low, high) factor range; one factor per segment for x and y, one for
+        speed and heading.
+
+    Fixes without geometry by their own flags (stale, dead-reckoned) are left as they are:
+    no filter uses them, and their size is what marks them.
+    """
+    batch = gnss.available.shape[0]
+    lo, hi = jnp.log(jnp.asarray(error_scale, jnp.float32))
+    factor = jnp.exp(lo + (hi - lo) * jax.random.uniform(key, (batch, 2)))
+    factor = jnp.concatenate([factor[:, :1], factor[:, :1], factor[:, 1:], factor[:, 1:]], -1)
+    measured = schema.has_geometry(gnss)[..., None]
+    factor = jnp.where(measured, factor[:, None, :], 1.0)
+    error = physics.innovation(gnss.z, truth_at_fixes)
+    scaled = physics.state_difference(truth_at_fixes + factor * error, jnp.zeros_like(error))
+    return gnss._replace(z=jnp.where(measured, scaled, gnss.z), std=gnss.std * factor)
 
 
 def rescale_conventions(gnss: schema.GnssEpochs, key: chex.PRNGKey,
@@ -212,8 +244,10 @@ def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
     Returns:
       (the batch with its receiver reports randomised, the filters' :class:`Starts`).
     """
-    mask_key, convention_key, outlier_key, start_key = jax.random.split(key, 4)
-    gnss = rescale_conventions(batch.gnss, convention_key, tuple(config.std_scale),
+    mask_key, convention_key, outlier_key, start_key, error_key = jax.random.split(key, 5)
+    gnss = scale_fix_errors(batch.gnss, schema.fix_truth(batch), error_key,
+                            tuple(config.error_scale))
+    gnss = rescale_conventions(gnss, convention_key, tuple(config.std_scale),
                                tuple(config.dop_scale), tuple(config.satellites_scale))
     gnss = mask_quality(gnss, mask_key, config.mask_prob, config.all_absent_prob)
     gnss = inject_outliers(gnss, outlier_key, config.outlier_prob,

@@ -96,15 +96,22 @@ class ExportedFilter:
         self._latency_range = gnss["latency"]["range"]
 
     # ---- packing -------------------------------------------------------------------
-    def init_carry(self, initial_state, unaided_s: float = 0.0) -> jax.Array:
+    def init_carry(self, initial_state, unaided_s: float = 0.0,
+                   yaw_rate_bias: float = 0.0) -> jax.Array:
         """The carry of a filter starting at ``initial_state`` ``[4]`` (x, y, v, psi),
         dead-reckoned for ``unaided_s`` seconds (0: known exactly; a start from one GNSS
-        fix should say a few seconds; see ``jaxfuse.filter.init_carry``)."""
+        fix should say a few seconds; see ``jaxfuse.filter.init_carry``), with the gyro
+        bias estimate ``yaw_rate_bias`` (rad/s; e.g. the last drive's)."""
         carry = np.zeros(self._carry["shape"], np.float32)
         fields = _fields(self._carry)
         offset, shape = fields["state"]
         carry[offset: offset + 4] = np.asarray(initial_state, np.float32).reshape(shape)
         carry[fields["unaided_s"][0]] = unaided_s
+        if "yaw_rate_bias" in fields:
+            carry[fields["yaw_rate_bias"][0]] = yaw_rate_bias
+        elif yaw_rate_bias:
+            raise ValueError("yaw_rate_bias: this export (version 1) carries no gyro bias "
+                             "estimate; expected 0.0, or re-export the model")
         return jax.device_put(carry, self.device)
 
     def unpack_carry(self, carry) -> dict[str, np.ndarray]:

@@ -49,7 +49,7 @@ from jaxfuse import cli, integrity, nets, pretrained, schema
 from jaxfuse import filter as jf
 
 FORMAT = "jaxfuse.exported_filter"
-VERSION = 1
+VERSION = 2  # 2: the carry gained yaw_rate_bias
 SPEC_FILE = "filter.json"
 FILES = {"step": "step.jaxexport", "scan": "scan.jaxexport"}
 
@@ -116,7 +116,8 @@ def carry_fields(model: nets.FusionModel) -> list[dict]:
             {"name": "fusion_lstm.h", "shape": [df]},
             {"name": "lost_s", "shape": [2], "unit": "s (position, heading)"},
             {"name": "lost_offset", "shape": [3], "unit": "m, m, rad"},
-            {"name": "unaided_s", "shape": [], "unit": "s the position has been dead-reckoned"}]
+            {"name": "unaided_s", "shape": [], "unit": "s the position has been dead-reckoned"},
+            {"name": "yaw_rate_bias", "shape": [], "unit": "rad/s, the gyro bias estimate"}]
 
 
 def output_fields(r: int) -> list[dict]:
@@ -153,13 +154,15 @@ def _flatten(parts, lead: tuple[int, ...] = ()) -> chex.Array:
 def pack_carry(carry: jf.FilterCarry) -> chex.Array:
     """A :class:`jaxfuse.filter.FilterCarry` as the flat array the export carries."""
     return _flatten([carry.state, carry.motion_window, *carry.measurement_lstm,
-                     *carry.fusion_lstm, carry.lost_s, carry.lost_offset, carry.unaided_s])
+                     *carry.fusion_lstm, carry.lost_s, carry.lost_offset, carry.unaided_s,
+                     carry.yaw_rate_bias])
 
 
 def unpack_carry(model: nets.FusionModel, vector: chex.Array) -> jf.FilterCarry:
     fields, _ = _with_offsets(carry_fields(model))
-    state, window, mc, mh, fc, fh, lost_s, lost_offset, unaided_s = _split(vector, fields)
-    return jf.FilterCarry(state, window, (mc, mh), (fc, fh), lost_s, lost_offset, unaided_s)
+    state, window, mc, mh, fc, fh, lost_s, lost_offset, unaided_s, bias = _split(vector, fields)
+    return jf.FilterCarry(state, window, (mc, mh), (fc, fh), lost_s, lost_offset, unaided_s,
+                          bias)
 
 
 def pack_cycles(cycles: schema.Cycles) -> tuple[chex.Array, chex.Array]:

@@ -3,7 +3,10 @@
 One cycle (Fig. 3 of the paper):
 
 1. MotionNet runs on each of the cycle's R frames (``jax.vmap``), giving the control
-   corrections delta u and the motion features Q; u_hat = u + delta u (``eq:apply_res``).
+   corrections delta u and the motion features Q; u_hat = u + delta u (``eq:apply_res``),
+   less the carried gyro bias estimate on omega (not in the paper; updated after each
+   cycle from the heading correction and at standstill,
+   :func:`jaxfuse.physics.yaw_rate_bias_update`).
 2. The R motion steps (``eq:pred_ctra``) chain from the carried state
    (:func:`jaxfuse.physics.rollout`).
 3. MeasurementNet and the classifier read the epoch; FusionNet reads R_n, the last m
@@ -72,6 +75,8 @@ class FilterCarry(NamedTuple):
       lost_offset: ``[3]`` the last refused innovation of x, y and psi.
       unaided_s: ``[]`` seconds the position has run on the motion model alone
         (:func:`unaided_clock`).
+      yaw_rate_bias: ``[]`` rad/s, the gyro bias estimate taken off the control's yaw
+        rate (:func:`jaxfuse.physics.yaw_rate_bias_update`).
     """
 
     state: chex.Array
@@ -81,6 +86,7 @@ class FilterCarry(NamedTuple):
     lost_s: chex.Array
     lost_offset: chex.Array
     unaided_s: chex.Array
+    yaw_rate_bias: chex.Array
 
 
 class FilterOutputs(NamedTuple):
@@ -126,13 +132,15 @@ def init_params(model: FusionModel, rng: chex.PRNGKey) -> chex.ArrayTree:
 
 
 def init_carry(model: FusionModel, initial_state: chex.Array,
-               unaided_s: chex.Array | float = 0.0) -> FilterCarry:
+               unaided_s: chex.Array | float = 0.0,
+               yaw_rate_bias: chex.Array | float = 0.0) -> FilterCarry:
     """The carry of a filter starting at ``initial_state`` ``[..., 4]`` (zeros elsewhere).
 
     ``unaided_s`` ``[...]``: how long that state has been dead-reckoned. 0 says the start
     is known exactly (training starts a quarter of its segments so, at the truth); a start
     from one GNSS fix is metres off and should pass a few seconds (training pairs 7 s with
-    a 2 m error); one known to be stale passes its age."""
+    a 2 m error); one known to be stale passes its age. ``yaw_rate_bias`` ``[...]``
+    (rad/s): the gyro bias estimate to start from, e.g. the last drive's final carry's."""
     batch = initial_state.shape[:-1]
     return FilterCarry(
         state=jnp.asarray(initial_state, jnp.float32),
@@ -142,6 +150,7 @@ def init_carry(model: FusionModel, initial_state: chex.Array,
         lost_s=jnp.zeros((*batch, 2)),
         lost_offset=jnp.zeros((*batch, 3)),
         unaided_s=jnp.broadcast_to(jnp.asarray(unaided_s, jnp.float32), batch),
+        yaw_rate_bias=jnp.broadcast_to(jnp.asarray(yaw_rate_bias, jnp.float32), batch),
     )
 
 
@@ -267,7 +276,8 @@ def _update(
     ``features`` are this cycle's (no N axis)."""
     deterministic = dropout_rng is None
     frames, gnss = inputs.frames, inputs.gnss
-    u_hat = schema.control_from_frames(frames) + features.delta_u  # eq:apply_res
+    u = schema.control_from_frames(frames)
+    u_hat = physics.without_yaw_rate_bias(u + features.delta_u, carry.yaw_rate_bias)  # eq:apply_res
     predicted = physics.rollout(carry.state, u_hat, frames.dt)
     x_pred = predicted[-1]
 
@@ -324,6 +334,11 @@ def _update(
         lost_offset=jnp.concatenate([jnp.where(reset_xy, 0.0, offset_xy),
                                      jnp.where(reset_psi, 0.0, offset_psi)]),
         unaided_s=unaided_clock(unaided_s, gain[:2]),
+        # Without a gradient, like the clock: 20 s training windows cannot teach the
+        # gains to serve an estimate that settles over a minute.
+        yaw_rate_bias=physics.yaw_rate_bias_update(
+            carry.yaw_rate_bias, jax.lax.stop_gradient(jnp.where(reset_psi, 0.0, gain[3] * r[3])),
+            u[:, 2], u[:, 0], frames.dt),
     )
     measurement = jnp.where(observed, z, jnp.nan)
     return next_carry, FilterOutputs(predicted, x_upd, logits, gain, measurement)

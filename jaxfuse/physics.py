@@ -11,6 +11,9 @@ Equation labels refer to ``paper.tex``:
 * ``eq:inno`` -> :func:`innovation` and :func:`normalize_innovation`; beside it
   :func:`innovation_size`, the unsaturated view FusionNet also reads (not in the paper);
 * ``eq:fuse`` -> :func:`gated_update`.
+
+Not in the paper: :func:`yaw_rate_bias_update`, the gyro bias estimate both the learned
+filter and the tuned EKF subtract from the control's yaw rate.
 """
 
 from __future__ import annotations
@@ -131,3 +134,58 @@ def innovation_size(r: chex.Array, c: chex.Array) -> chex.Array:
 def gated_update(x_pred: chex.Array, o: chex.Array, r: chex.Array) -> chex.Array:
     """X_upd = X_pred + sigmoid(o) * r with heading wrapped, ``eq:fuse``; all ``[..., 4]``."""
     return _with_wrapped_heading(x_pred + jax.nn.sigmoid(o) * r)
+
+
+# The gyro's turn-on bias (0.1-0.5 deg/s on automotive and consumer MEMS) is constant over
+# a drive and unobservable to a per-frame correction: MotionNet sees one frame, so it
+# cannot tell a bias from the car turning. Dead-reckoned through a 3 min tunnel, 0.2 deg/s
+# is 0.6 rad of heading and ~100 m of position. Both filters estimate it from what they
+# already do: a steady heading correction of the same sign is the bias accumulating
+# between fixes (integral action of a complementary filter), and at a standstill the
+# gyro reads the bias alone (a zero-angular-rate update).
+YAW_BIAS_TAU_S = 60.0  # s: averages heading noise and NLOS courses over a minute
+YAW_BIAS_STANDSTILL_TAU_S = 10.0  # s: a stopped car's gyro reads the bias plus vibration
+YAW_BIAS_LIMIT = 0.035  # rad/s (2 deg/s): above any MEMS turn-on bias in the notes
+STANDSTILL_SPEED = 0.01  # m/s: wheel speed sensors read exactly 0 when stopped
+
+
+def yaw_rate_bias_update(bias: chex.Array, heading_correction: chex.Array,
+                         yaw_rate: chex.Array, speed: chex.Array,
+                         dt: chex.Array) -> chex.Array:
+    """The gyro yaw-rate bias estimate after one cycle (rad/s), ``[...]``.
+
+    Integral action on the heading correction the update applied: with the bias b
+    subtracted from the control, the heading drifts by (bias - b) dt_cycle between fixes
+    and the update corrects it by -(bias - b) dt_cycle, so b <- b - correction / tau
+    converges to the bias in about tau. The correction is clipped to the drift the
+    largest plausible bias makes in one cycle, so a wild heading fix the gain took, a
+    recovery reset or the first fix after a tunnel moves b by little. In a cycle with the
+    car stopped (every chassis speed below :data:`STANDSTILL_SPEED`) the mean gyro yaw
+    rate is the bias, and b moves towards it with :data:`YAW_BIAS_STANDSTILL_TAU_S`,
+    unless it reads more than the limit from b (the car is turning, e.g. creeping below
+    the wheel sensors' cut-off).
+
+    Args:
+      bias: ``[...]`` the estimate before the cycle.
+      heading_correction: ``[...]`` rad the update added to the heading (0: none).
+      yaw_rate: ``[..., R]`` the gyro's yaw rate over the cycle, uncorrected (rad/s).
+      speed: ``[..., R]`` the chassis' speed over the cycle (m/s).
+      dt: ``[..., R]`` step lengths (s).
+
+    Returns:
+      ``[...]`` the new estimate, within +-:data:`YAW_BIAS_LIMIT`.
+    """
+    cycle_s = jnp.sum(dt, axis=-1)
+    most = YAW_BIAS_LIMIT * cycle_s
+    bias = bias - jnp.clip(heading_correction, -most, most) / YAW_BIAS_TAU_S
+    still_rate = jnp.sum(yaw_rate * dt, axis=-1) / jnp.maximum(cycle_s, 1e-6)
+    stopped = (jnp.all(jnp.abs(speed) < STANDSTILL_SPEED, axis=-1)
+               & (jnp.abs(still_rate - bias) < YAW_BIAS_LIMIT))
+    blend = jnp.minimum(cycle_s / YAW_BIAS_STANDSTILL_TAU_S, 1.0)
+    bias = jnp.where(stopped, bias + blend * (still_rate - bias), bias)
+    return jnp.clip(bias, -YAW_BIAS_LIMIT, YAW_BIAS_LIMIT)
+
+
+def without_yaw_rate_bias(u: chex.Array, bias: chex.Array) -> chex.Array:
+    """Controls ``[..., R, 3]`` with the bias estimate ``[...]`` taken off omega."""
+    return u.at[..., 2].add(-jnp.asarray(bias)[..., None])

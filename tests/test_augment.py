@@ -6,7 +6,7 @@ import numpy as np
 
 from configs import default
 from conftest import synthetic_drive
-from jaxfuse import augment, losses, schema
+from jaxfuse import augment, losses, physics, schema
 
 
 def _batch(size=64, cycles=10):
@@ -37,6 +37,31 @@ def test_outliers_are_far_and_claim_good_flags_where_reported():
     claimed = hit & (np.asarray(gnss.solution_type) == int(schema.SolutionType.RTK_FIXED))
     assert 0.35 < claimed.sum() / hit.sum() < 0.65
     np.testing.assert_allclose(np.asarray(gnss.std)[claimed][:, :2], 0.02)
+
+
+def test_fix_errors_scale_per_segment_with_their_std_and_stale_fixes_stay():
+    batch = _batch(256)
+    dop = np.asarray(batch.gnss.dop).copy()
+    dop[:, 3] = 99.99  # one fix per segment without geometry
+    batch = batch._replace(gnss=batch.gnss._replace(dop=jnp.asarray(dop)))
+    truth = schema.fix_truth(batch)
+    gnss = augment.scale_fix_errors(batch.gnss, truth, jax.random.key(5), (0.4, 2.5))
+    before = np.asarray(physics.state_difference(batch.gnss.z, truth))
+    after = np.asarray(physics.state_difference(gnss.z, truth))
+    measured = (np.isfinite(before[..., 0]) & (dop < 99))[..., None]
+    before, after = np.where(measured, before, 0.0), np.where(measured, after, 0.0)
+    per_segment = (after * before).sum(1) / (before**2).sum(1)  # [B, 4] least squares
+    # One factor per segment (up to float32 rounding of positions hundreds of metres out):
+    # x and y share it, speed and heading share another.
+    np.testing.assert_allclose(after, per_segment[:, None] * before, atol=2e-4)
+    np.testing.assert_allclose(per_segment[:, 0], per_segment[:, 1], rtol=1e-4)
+    np.testing.assert_allclose(per_segment[:, 2], per_segment[:, 3], rtol=1e-3)
+    assert per_segment.min() >= 0.4 - 1e-4 and per_segment.max() <= 2.5 + 1e-4
+    assert np.corrcoef(np.log(per_segment[:, 0]), np.log(per_segment[:, 2]))[0, 1] < 0.3
+    std_ratio = np.asarray(gnss.std / batch.gnss.std)[:, 0, 0]
+    np.testing.assert_allclose(std_ratio, per_segment[:, 0], rtol=1e-4)
+    # The stale fixes are as they were.
+    np.testing.assert_array_equal(np.asarray(gnss.z)[:, 3], np.asarray(batch.gnss.z)[:, 3])
 
 
 def test_starts_are_off_the_truth_by_the_configured_spread():

@@ -545,16 +545,45 @@ def test_adaptive_noise_is_finite_batched_on_garbage():
         assert np.all(np.isfinite(np.asarray(leaf, np.float32)))
 
 
-def test_legacy_params_record_loads_with_adaptive_defaults(tmp_path):
+def test_gyro_bias_estimate_holds_the_heading_through_an_outage(jitted_run):
+    """A gyro 0.004 rad/s off, 250 s of fixes, then 50 s without: the tuned EKF's bias
+    estimate keeps the outage's heading drift to a fraction of the 0.2 rad it is without."""
+    drive = synthetic_drive(1500, seed=14)
+    imu = drive.frames.imu.copy()
+    imu[..., schema.IMU_GZ] += 0.004
+    std = drive.gnss.std.copy()
+    std[..., 3] = 0.02
+    available = drive.gnss.available.copy()
+    available[1250:] = False
+    drive = drive._replace(frames=drive.frames._replace(imu=imu),
+                           gnss=drive.gnss._replace(std=std, available=available))
+    errors = {}
+    for switch in (0.0, 1.0):
+        params = ekf.tuned_initial_params()._replace(yaw_rate_bias=jnp.asarray(switch))
+        final, out = jitted_run(params, ekf.init_carry(params, drive.initial_state),
+                                _cycles(drive))
+        heading = physics.wrap_angle(out.updated[-1, 3] - drive.truth[-1, 3])
+        errors[switch] = abs(float(heading))
+        if switch:
+            assert float(final.yaw_rate_bias) == pytest.approx(0.004, rel=0.1)
+        else:
+            assert float(final.yaw_rate_bias) == 0.0
+    assert errors[0.0] > 0.15 and errors[1.0] < 0.3 * errors[0.0]
+
+
+@pytest.mark.parametrize("legacy_format", sorted(ekf.LEGACY_FORMATS))
+def test_legacy_params_record_loads_with_defaults(tmp_path, legacy_format):
     from jaxfuse import integrity
 
+    lacking = ekf.LEGACY_FORMATS[legacy_format]
     params = ekf.tuned_initial_params()
-    arrays = {k: np.asarray(v) for k, v in params._asdict().items()
-              if k not in ekf.ADAPTIVE_FIELDS}
+    arrays = {k: np.asarray(v) for k, v in params._asdict().items() if k not in lacking}
     path = tmp_path / "old.json"
-    integrity.write_json_record(path, ekf.LEGACY_FORMAT, arrays, {})
+    integrity.write_json_record(path, legacy_format, arrays, {})
     loaded = ekf.load_params(path)
-    for a, b in zip(params, loaded, strict=True):
+    # As it was fitted: no gyro bias estimate; the adaptive noise on, as tuned.
+    expected = params._replace(yaw_rate_bias=jnp.zeros((), jnp.float32))
+    for a, b in zip(expected, loaded, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6)
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(integrity.DamagedFileError):

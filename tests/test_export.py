@@ -81,11 +81,13 @@ def test_exported_scan_and_run_equal_the_in_process_run(model, params, drive, ex
                                **TOLERANCE)
 
 
-def test_exported_carry_says_how_old_its_start_is(model, exported, drive):
-    flat = exported.init_carry(drive.initial_state, unaided_s=120.0)
-    carry = jf.init_carry(model, drive.initial_state, unaided_s=120.0)
+def test_exported_carry_says_how_old_its_start_is_and_its_gyro_bias(model, exported, drive):
+    flat = exported.init_carry(drive.initial_state, unaided_s=120.0, yaw_rate_bias=0.003)
+    carry = jf.init_carry(model, drive.initial_state, unaided_s=120.0, yaw_rate_bias=0.003)
     np.testing.assert_array_equal(np.asarray(flat), np.asarray(export.pack_carry(carry)))
-    assert exported.unpack_carry(flat)["unaided_s"] == pytest.approx(120.0)
+    named = exported.unpack_carry(flat)
+    assert named["unaided_s"] == pytest.approx(120.0)
+    assert named["yaw_rate_bias"] == pytest.approx(0.003)
 
 
 def test_filter_json_gives_shapes_channels_units_r_and_latency(exported_dir, model):

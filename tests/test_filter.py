@@ -20,13 +20,15 @@ def _run(model, params, drive, jit=True):
 def test_zero_networks_give_dead_reckoning_and_half_gain(model, zero_params, drive):
     """With all-zero parameters delta_u = 0 and o = 0, so the cycle is the plain motion
     model followed by X_upd = X_pred + 0.5 r (eq:fuse by hand); without a fix the chassis
-    speed is the speed's measurement."""
-    _, out = _run(model, zero_params, drive)
+    speed is the speed's measurement. The gyro bias estimate follows the heading
+    corrections."""
+    final, out = _run(model, zero_params, drive)
     cycles = schema.drive_cycles(drive)
     u = schema.control_from_frames(cycles.frames)
-    state = jnp.asarray(drive.initial_state)
+    state, bias = jnp.asarray(drive.initial_state), 0.0
     for n in range(cycles.frames.dt.shape[0]):
-        predicted = physics.rollout(state, u[n], cycles.frames.dt[n])
+        predicted = physics.rollout(state, physics.without_yaw_rate_bias(u[n], bias),
+                                    cycles.frames.dt[n])
         np.testing.assert_allclose(out.predicted[n], predicted, atol=1e-4)
         x_pred = predicted[-1]
         if drive.gnss.available[n]:
@@ -36,6 +38,10 @@ def test_zero_networks_give_dead_reckoning_and_half_gain(model, zero_params, dri
         expected = physics.gated_update(x_pred, jnp.zeros(4), r)
         np.testing.assert_allclose(out.updated[n], expected, atol=1e-4)
         state = out.updated[n]
+        bias = physics.yaw_rate_bias_update(bias, 0.5 * r[3], u[n, :, 2], u[n, :, 0],
+                                            cycles.frames.dt[n])
+    assert float(final.yaw_rate_bias) != 0.0
+    np.testing.assert_allclose(final.yaw_rate_bias, bias, rtol=1e-4, atol=1e-9)
 
 
 def test_jit_equals_eager(model, params, drive, jitted_run):
@@ -312,6 +318,22 @@ def test_a_lost_filter_recovers_to_consistent_fixes(model, params):
     error = np.hypot(*(np.asarray(out.updated)[:, :2] - schema.epoch_truth(lost)[:, :2]).T)
     reset = int(np.argmax(error < 1.0))
     assert error[0] > 50.0 and 0 < reset <= jf.RECOVERY_S * 5 + 1 and error[-1] < 1.0
+
+
+def test_a_biased_gyro_is_estimated_from_the_heading_fixes(model, zero_params):
+    """The gyro reads 0.01 rad/s too much; with heading fixes at gain 1/2 (zero
+    networks) the estimate grows towards it as b(t) = bias (1 - exp(-t / tau))."""
+    drive = synthetic_drive(num_cycles=60, seed=13)
+    imu = np.asarray(drive.frames.imu).copy()
+    imu[..., schema.IMU_GZ] += 0.01
+    gnss = drive.gnss._replace(available=np.ones(60, bool),
+                               z=np.asarray(schema.epoch_truth(drive), np.float32))
+    biased = drive._replace(frames=drive.frames._replace(imu=imu), gnss=gnss)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    final, _ = jax.jit(jf.run, static_argnums=0)(model, zero_params, carry,
+                                                 schema.drive_cycles(biased))
+    expected = 0.01 * (1.0 - np.exp(-12.0 / physics.YAW_BIAS_TAU_S))
+    assert float(final.yaw_rate_bias) == pytest.approx(expected, rel=0.25)
 
 
 def test_isolated_wild_fixes_never_reset_the_filter(model, params):

@@ -99,3 +99,43 @@ def test_gradients_are_finite_through_every_function():
     grads = jax.grad(scalar, argnums=(0, 1))(jnp.array([0.0, 0.0, 5.0, -3.1]), jnp.ones(3))
     assert all(bool(jnp.isfinite(g).all()) for g in grads)
     assert float(jnp.abs(grads[1]).sum()) > 0
+
+
+@pytest.mark.parametrize("transform", TRANSFORMS.values(), ids=TRANSFORMS.keys())
+def test_yaw_rate_bias_integrates_heading_corrections_to_the_bias(transform):
+    """A loop with the gyro biased by 0.004 rad/s and heading fixes corrected with gain
+    w: the estimate settles on the bias in a few time constants."""
+    update = transform(physics.yaw_rate_bias_update)
+    bias, error, true_bias, w = 0.0, 0.0, 0.004, 0.4
+    dt, speed, rate = np.full(20, 0.01), np.full(20, 10.0), np.zeros(20)
+    for _ in range(int(5 * physics.YAW_BIAS_TAU_S / 0.2)):
+        error += (true_bias - bias) * 0.2  # drift between fixes, less the estimate
+        correction = -w * error
+        error += correction
+        bias = float(update(bias, correction, rate, speed, dt))
+    assert bias == pytest.approx(true_bias, rel=0.02)
+
+
+def test_yaw_rate_bias_ignores_large_corrections_and_takes_standstills():
+    dt, moving, stopped = np.full(20, 0.01), np.full(20, 10.0), np.zeros(20)
+    update = physics.yaw_rate_bias_update
+    # A 1 rad correction (a wild fix, a reset) moves it no more than the largest bias
+    # drifts in a cycle.
+    step = float(update(0.0, 1.0, np.zeros(20), moving, dt))
+    assert step == pytest.approx(-physics.YAW_BIAS_LIMIT * 0.2 / physics.YAW_BIAS_TAU_S)
+    # Stopped, the gyro reads the bias: 0.003 rad/s pulls the estimate towards it...
+    blend = 0.2 / physics.YAW_BIAS_STANDSTILL_TAU_S
+    reading = np.full(20, 0.003)
+    assert float(update(0.0, 0.0, reading, stopped, dt)) == pytest.approx(0.003 * blend)
+    # ...but not while moving, nor when it reads a turn (creeping below the wheel sensors).
+    assert float(update(0.0, 0.0, reading, moving, dt)) == 0.0
+    assert float(update(0.0, 0.0, np.full(20, 0.2), stopped, dt)) == 0.0
+    # Never beyond the limit, and the control loses exactly the estimate.
+    assert float(update(0.0349, -0.5, np.zeros(20), moving, dt)) == pytest.approx(
+        physics.YAW_BIAS_LIMIT)
+    u = jnp.ones((2, 20, 3))
+    np.testing.assert_allclose(physics.without_yaw_rate_bias(u, jnp.array([0.1, 0.2]))[..., 2],
+                               np.array([[0.9] * 20, [0.8] * 20]), rtol=1e-6)
+    grad = jax.grad(lambda b, c: update(b, c, np.zeros(20), moving, dt), argnums=(0, 1))(
+        0.001, 0.001)
+    assert np.all(np.isfinite(grad))

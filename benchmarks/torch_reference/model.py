@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from jaxfuse import filter as jf
-from jaxfuse import nets, schema
+from jaxfuse import nets, physics, schema
 
 _SPEED, _HEADING = 2, 3  # state components
 # I_g: satellites, 4 log std, DOP (each with a presence flag), the solution type one-hot,
@@ -354,7 +354,8 @@ class Prepared(NamedTuple):
     """The per-frame work of one or more cycles, which needs no carried state.
 
     Attributes:
-      u_hat: ``[..., R, 3]`` corrected controls u + delta u.
+      u: ``[..., R, 3]`` the controls as measured.
+      u_hat: ``[..., R, 3]`` corrected controls u + delta u (before the gyro bias).
       dt: ``[..., R]`` seconds.
       q: ``[..., R, F]`` motion features.
       measurement_input: ``[..., 38]`` the epoch's frame (normalised) and I_g.
@@ -364,6 +365,7 @@ class Prepared(NamedTuple):
       latency: ``[...]`` the fix's age, s.
     """
 
+    u: torch.Tensor
     u_hat: torch.Tensor
     dt: torch.Tensor
     q: torch.Tensor
@@ -377,9 +379,25 @@ def prepare(tm: TorchFusionModel, frames: schema.SensorFrames, gnss: schema.Gnss
     """MotionNet and the GNSS inputs of cycles ``[..., R]`` (one) or ``[..., N, R]`` (many)."""
     x = tm.frame_inputs(frames.imu, frames.chassis)
     delta_u, q = tm.motion_net(x)
-    u_hat = control_from_frames(frames) + delta_u  # eq:apply_res
+    u = control_from_frames(frames)
     measurement_input = torch.cat([x[..., -1, :], tm.gnss_inputs(gnss)], dim=-1)
-    return Prepared(u_hat, frames.dt, q, measurement_input, gnss.z, usable(gnss), gnss.latency)
+    return Prepared(u, u + delta_u, frames.dt, q, measurement_input, gnss.z, usable(gnss),
+                    gnss.latency)  # eq:apply_res
+
+
+def yaw_rate_bias_update(bias: torch.Tensor, heading_correction: torch.Tensor,
+                         yaw_rate: torch.Tensor, speed: torch.Tensor,
+                         dt: torch.Tensor) -> torch.Tensor:
+    """``physics.yaw_rate_bias_update``: ``[...]``, ``[...]``, ``[..., R]`` x 3 -> ``[...]``."""
+    cycle_s = dt.sum(-1)
+    most = physics.YAW_BIAS_LIMIT * cycle_s
+    bias = bias - torch.clamp(heading_correction, -most, most) / physics.YAW_BIAS_TAU_S
+    still_rate = (yaw_rate * dt).sum(-1) / cycle_s.clamp(min=1e-6)
+    stopped = ((speed.abs() < physics.STANDSTILL_SPEED).all(-1)
+               & ((still_rate - bias).abs() < physics.YAW_BIAS_LIMIT))
+    blend = (cycle_s / physics.YAW_BIAS_STANDSTILL_TAU_S).clamp(max=1.0)
+    bias = torch.where(stopped, bias + blend * (still_rate - bias), bias)
+    return bias.clamp(-physics.YAW_BIAS_LIMIT, physics.YAW_BIAS_LIMIT)
 
 
 def _lost(lost_s: torch.Tensor, offset: torch.Tensor, previous: torch.Tensor,
@@ -419,7 +437,10 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     Returns:
       (the next :class:`jaxfuse.filter.FilterCarry`, :class:`jaxfuse.filter.FilterOutputs`).
     """
-    predicted = rollout(carry.state, p.u_hat, p.dt)
+    # physics.without_yaw_rate_bias: the gyro bias estimate off omega.
+    u_hat = torch.cat([p.u_hat[..., :2], p.u_hat[..., 2:] - carry.yaw_rate_bias[..., None, None]],
+                      dim=-1)
+    predicted = rollout(carry.state, u_hat, p.dt)
     x_pred = predicted[..., -1, :]
     window = torch.cat([carry.motion_window, p.q], dim=-2)[..., -tm.motion_window :, :]
 
@@ -433,7 +454,7 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     observed = from_gnss | from_chassis
     reference = torch.where(from_gnss, x_measured, x_pred)
     z = torch.where(from_gnss, p.z, reference)  # unobserved components: zero innovation
-    z = torch.where(from_chassis, p.u_hat[..., -1, 0:1], z)
+    z = torch.where(from_chassis, u_hat[..., -1, 0:1], z)
     r = state_difference(z, reference)
     cycle_s = p.dt.sum(-1)
     unaided_s = carry.unaided_s + cycle_s
@@ -468,6 +489,10 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
                                torch.where(reset_psi[..., None], 0.0, offset_psi)], dim=-1),
         # jf.unaided_clock: the share of the position innovation applied resets it.
         unaided_s=unaided_s * (1.0 - gain[..., :2].detach().mean(-1)),
+        yaw_rate_bias=yaw_rate_bias_update(
+            carry.yaw_rate_bias,
+            torch.where(reset_psi, 0.0, gain[..., _HEADING] * r[..., _HEADING]).detach(),
+            p.u[..., 2], p.u[..., 0], p.dt),
     )
     measurement = torch.where(observed, z, torch.nan)
     return next_carry, jf.FilterOutputs(predicted, x_upd, logits, gain, measurement)
@@ -489,6 +514,7 @@ def init_carry(tm: TorchFusionModel, initial_state: torch.Tensor) -> jf.FilterCa
         lost_s=zeros(2),
         lost_offset=zeros(3),
         unaided_s=zeros(),
+        yaw_rate_bias=zeros(),
     )
 
 
@@ -496,8 +522,8 @@ def carry_from_jaxfuse(carry: jf.FilterCarry, device: torch.device | str = "cpu"
                        ) -> jf.FilterCarry:
     """A jaxfuse :class:`jaxfuse.filter.FilterCarry` (jax or numpy arrays) as the
     reference's (torch tensors, the same dtypes), every field: state, motion window, both LSTM
-    carries (c, h), the recovery clocks (lost_s, lost_offset) and the unaided clock
-    (unaided_s). A handed-over filter
+    carries (c, h), the recovery clocks (lost_s, lost_offset), the unaided clock
+    (unaided_s) and the gyro bias estimate (yaw_rate_bias). A handed-over filter
     continues exactly where the other one was, a half-counted recovery included."""
     return to_torch(jf.FilterCarry(*carry), device)  # a carry of fewer fields fails
 

@@ -125,6 +125,10 @@ class EkfParams(NamedTuple):
         estimate's prior (it fades like any sample), fitted.
       log_adaptive_floor: ``[4]`` log of the smallest std the estimate may reach (m, m,
         m/s, rad), fitted.
+      yaw_rate_bias: ``[]`` 1.0: a gyro bias estimate is taken off the control's yaw rate,
+        updated after each cycle from the heading correction and at standstill
+        (:func:`jaxfuse.physics.yaw_rate_bias_update`, the learned filter's own
+        estimator); 0.0: none (the paper's EKF). A switch, not fitted.
     """
 
     log_process_std: chex.Array
@@ -142,6 +146,7 @@ class EkfParams(NamedTuple):
     log_adaptive_epochs: chex.Array
     log_adaptive_prior: chex.Array
     log_adaptive_floor: chex.Array
+    yaw_rate_bias: chex.Array
 
 
 class AdaptiveNoise(NamedTuple):
@@ -160,13 +165,15 @@ class AdaptiveNoise(NamedTuple):
 
 class EkfCarry(NamedTuple):
     """Mean ``[4]``, covariance ``[4, 4]`` after the last update, per component the
-    number of consecutive epochs whose plausible fix the gate rejected ``[4]``, and the
-    adaptive noise statistics (:class:`AdaptiveNoise`)."""
+    number of consecutive epochs whose plausible fix the gate rejected ``[4]``, the
+    adaptive noise statistics (:class:`AdaptiveNoise`) and the gyro bias estimate ``[]``
+    (rad/s; stays 0 with ``params.yaw_rate_bias`` off)."""
 
     state: chex.Array
     covariance: chex.Array
     rejected: chex.Array
     noise: AdaptiveNoise
+    yaw_rate_bias: chex.Array
 
 
 class EkfOutputs(NamedTuple):
@@ -218,6 +225,7 @@ def paper_params() -> EkfParams:
         log_adaptive_epochs=jnp.log(jnp.full((4,), 25.0, jnp.float32)),
         log_adaptive_prior=jnp.log(jnp.full((4,), 2.0, jnp.float32)),
         log_adaptive_floor=jnp.log(jnp.array([0.1, 0.1, 0.02, 0.002], jnp.float32)),
+        yaw_rate_bias=jnp.zeros((), jnp.float32),
     )
 
 
@@ -226,7 +234,8 @@ def tuned_initial_params() -> EkfParams:
     99.9 % quantile and a floor per component (what an engineer would set by hand: a few
     decimetres, 5 cm/s, half a degree) and the adaptive noise for receivers reporting no
     std (forgetting over 25 epochs, a prior of 2 epochs at the fallback, a floor of 10 cm,
-    2 cm/s, 0.1 degree), the starting point of :mod:`jaxfuse.baselines.fit_ekf`."""
+    2 cm/s, 0.1 degree) and the gyro bias estimate, the starting point of
+    :mod:`jaxfuse.baselines.fit_ekf`."""
     return paper_params()._replace(
         log_floor=_log_rows([0.3, 0.3, 0.05, 0.01]),
         gate=jnp.full((4,), CHI2_1DOF_999, jnp.float32),
@@ -235,6 +244,7 @@ def tuned_initial_params() -> EkfParams:
         geometry_gate=jnp.ones((), jnp.float32),
         chassis_speed=jnp.ones((), jnp.float32),
         adaptive_noise=jnp.ones((), jnp.float32),
+        yaw_rate_bias=jnp.ones((), jnp.float32),
     )
 
 
@@ -345,6 +355,7 @@ def init_carry(params: EkfParams, initial_state: chex.Array) -> EkfCarry:
         covariance=jnp.diag(jnp.exp(2.0 * params.log_initial_std)),
         rejected=jnp.zeros(4, jnp.float32),
         noise=init_noise(params),
+        yaw_rate_bias=jnp.zeros((), jnp.float32),
     )
 
 
@@ -361,7 +372,7 @@ def predict(
     Returns:
       (predicted states ``[R, 4]``, covariance after the last step ``[4, 4]``).
     """
-    u = schema.control_from_frames(frames)
+    u = physics.without_yaw_rate_bias(schema.control_from_frames(frames), carry.yaw_rate_bias)
     predicted = physics.rollout(carry.state, u, frames.dt)
     before = jnp.concatenate([carry.state[None], predicted[:-1]], axis=0)
     jacobians = physics.motion_jacobian(before, u, frames.dt)
@@ -528,7 +539,12 @@ def cycle(
         params, predicted[-1], cov, inputs.gnss, gate_softness, x_measured, carry.rejected,
         speed_reference, carry.noise,
     )
-    return EkfCarry(x, cov, rejected, noise), EkfOutputs(predicted, x, cov, accepted)
+    u = schema.control_from_frames(inputs.frames)
+    bias = physics.yaw_rate_bias_update(
+        carry.yaw_rate_bias, physics.wrap_angle(x[3] - predicted[-1, 3]), u[:, 2], u[:, 0],
+        inputs.frames.dt)
+    bias = jnp.where(params.yaw_rate_bias > 0.5, bias, 0.0)
+    return EkfCarry(x, cov, rejected, noise, bias), EkfOutputs(predicted, x, cov, accepted)
 
 
 def run(
@@ -553,12 +569,19 @@ def run(
                         cycles)
 
 
-FORMAT = "jaxfuse.ekf_params/3"
-# Version 2 lacked the adaptive noise fields; its records load with the tuned EKF's
-# defaults for them (:func:`tuned_initial_params`: adaptation on).
-LEGACY_FORMAT = "jaxfuse.ekf_params/2"
+FORMAT = "jaxfuse.ekf_params/4"
 ADAPTIVE_FIELDS = ("adaptive_noise", "log_adaptive_epochs", "log_adaptive_prior",
                    "log_adaptive_floor")
+# Older records load with defaults for the fields they lack: version 3 lacked the gyro
+# bias switch (off: as it was fitted); version 2 also lacked the adaptive noise fields
+# (the tuned EKF's defaults, :func:`tuned_initial_params`: adaptation on).
+LEGACY_FORMATS = {"jaxfuse.ekf_params/3": ("yaw_rate_bias",),
+                  "jaxfuse.ekf_params/2": ("yaw_rate_bias", *ADAPTIVE_FIELDS)}
+
+
+def _legacy_defaults(fields: tuple[str, ...]) -> dict[str, np.ndarray]:
+    defaults = tuned_initial_params()._replace(yaw_rate_bias=jnp.zeros((), jnp.float32))
+    return {k: np.asarray(getattr(defaults, k)) for k in fields}
 
 
 def save_params(params: EkfParams, path: str | os.PathLike, metadata: dict | None = None) -> None:
@@ -571,8 +594,7 @@ def save_params(params: EkfParams, path: str | os.PathLike, metadata: dict | Non
 def load_params(path: str | os.PathLike) -> EkfParams:
     """Read params written by :func:`save_params`.
 
-    A record of :data:`LEGACY_FORMAT` (no adaptive noise fields) gets the tuned EKF's
-    defaults for :data:`ADAPTIVE_FIELDS`.
+    A record of one of :data:`LEGACY_FORMATS` gets defaults for the fields it lacks.
 
     Raises:
       jaxfuse.integrity.DamagedFileError: the file is truncated, not JSON, of another
@@ -582,14 +604,17 @@ def load_params(path: str | os.PathLike) -> EkfParams:
     try:
         arrays = integrity.read_json_record(path, FORMAT)
     except integrity.DamagedFileError as error:
-        try:
-            arrays = integrity.read_json_record(path, LEGACY_FORMAT)
-        except integrity.DamagedFileError as legacy_error:
-            # A legacy record that is itself damaged says so; anything else: the first.
-            legacy = "expected format" not in str(legacy_error)
-            raise (legacy_error if legacy else error) from None
-        defaults = tuned_initial_params()
-        arrays = {**{k: np.asarray(getattr(defaults, k)) for k in ADAPTIVE_FIELDS}, **arrays}
+        for legacy_format, lacking in LEGACY_FORMATS.items():
+            try:
+                arrays = {**_legacy_defaults(lacking),
+                          **integrity.read_json_record(path, legacy_format)}
+                break
+            except integrity.DamagedFileError as legacy_error:
+                # A legacy record that is itself damaged says so; anything else: the first.
+                if "expected format" not in str(legacy_error):
+                    raise legacy_error from None
+        else:
+            raise error from None
     missing = [k for k in EkfParams._fields if k not in arrays]
     if missing:
         raise integrity.DamagedFileError(path, f"missing params {missing}")
