@@ -6,7 +6,7 @@
 VARIANT is one of
 
 * ``no_mixture``: the paper's setting, one receiver (RTK with dual antenna) and one car in
-  training, no masking of quality fields;
+  training, no masking of quality fields, no scaling of the fix errors;
 * ``no_masking``: the receiver and vehicle mixture, no masking;
 * ``mixture``: the mixture with masking (the default configuration's data and losses).
 
@@ -30,6 +30,7 @@ def get_config(variant: str = "mixture"):
         config.augment.mask_prob = 0.0
         config.augment.all_absent_prob = 0.0
     if variant == "no_mixture":
+        config.augment.error_scale = (1.0, 1.0)
         for split in ("train_short", "train_long"):
             mix = config.data[split].receiver_mix
             for name in mix.keys():

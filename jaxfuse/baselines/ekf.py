@@ -39,7 +39,10 @@ switch on (see :class:`EkfParams`): latency compensation from each epoch's
 not measured, :func:`jaxfuse.schema.has_geometry`, is no measurement), and the chassis'
 speed as the speed measurement where GNSS gives none or one that disagrees with the
 wheels (a stale fix), so the state speed does not drift through a tunnel; gate-timeout
-resets only take credible fixes (:func:`reset_credible`).
+resets only take credible fixes (:func:`reset_credible`); and the gyro bias estimate the
+learned filter uses (:func:`jaxfuse.physics.yaw_rate_bias_update`, fed with the EKF's own
+heading correction and carried beside its state rather than in it, so the state stays
+[x, y, v, psi] and the covariance 4 x 4).
 
 Missing data
 ------------
