@@ -119,7 +119,7 @@ def get_augment_config() -> ml_collections.ConfigDict:
     # A quarter start exactly at the truth, told so (unaided_s = 0), as every evaluation
     # here starts both filters and the tuned EKF is told with its 0.1 m initial std;
     # without them the learned filter cannot trust a known start and the EKF can (with a
-    # 2 m initial std the tuned EKF's test RMSE goes from 2.72 to 4.17 m, benchmarks/
+    # 2 m initial std the tuned EKF's test RMSE goes from 2.81 to 4.24 m, benchmarks/
     # ekf_known_start.py). The rest (initial_error_std) are said to be 7 s old: 2 m at
     # the 0.3 m/s drift above.
     a.exact_start_prob = 0.25
