@@ -118,7 +118,7 @@ def scale_fix_errors(gnss: schema.GnssEpochs, truth_at_fixes: chex.Array, key: c
     measured = schema.has_geometry(gnss)[..., None]
     factor = jnp.where(measured, factor[:, None, :], 1.0)
     error = physics.innovation(gnss.z, truth_at_fixes)
-    scaled = physics.state_difference(truth_at_fixes + factor * error, jnp.zeros_like(error))
+    scaled = physics.wrap_heading(truth_at_fixes + factor * error)
     return gnss._replace(z=jnp.where(measured, scaled, gnss.z), std=gnss.std * factor)
 
 

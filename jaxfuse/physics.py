@@ -30,7 +30,8 @@ def wrap_angle(angle: chex.Array) -> chex.Array:
     return (angle + jnp.pi) % (2.0 * jnp.pi) - jnp.pi
 
 
-def _with_wrapped_heading(state_like: chex.Array) -> chex.Array:
+def wrap_heading(state_like: chex.Array) -> chex.Array:
+    """A state (or state difference) ``[..., 4]`` with its heading wrapped to [-pi, pi)."""
     state_like = jnp.asarray(state_like)
     return jnp.concatenate([state_like[..., :_HEADING], wrap_angle(state_like[..., _HEADING:])], -1)
 
@@ -54,7 +55,7 @@ def motion_step(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
     increment = jnp.stack(
         [jnp.cos(psi) * u[..., 0], jnp.sin(psi) * u[..., 0], u[..., 1], u[..., 2]], axis=-1
     )
-    return _with_wrapped_heading(state + increment * dt[..., None])
+    return wrap_heading(state + increment * dt[..., None])
 
 
 def rollout(state: chex.Array, u: chex.Array, dt: chex.Array) -> chex.Array:
@@ -107,7 +108,7 @@ def state_difference(a: chex.Array, b: chex.Array) -> chex.Array:
     Returns:
       ``[..., 4]``.
     """
-    return _with_wrapped_heading(a - b)
+    return wrap_heading(a - b)
 
 
 def innovation(z: chex.Array, x_pred: chex.Array) -> chex.Array:
@@ -133,7 +134,7 @@ def innovation_size(r: chex.Array, c: chex.Array) -> chex.Array:
 
 def gated_update(x_pred: chex.Array, o: chex.Array, r: chex.Array) -> chex.Array:
     """X_upd = X_pred + sigmoid(o) * r with heading wrapped, ``eq:fuse``; all ``[..., 4]``."""
-    return _with_wrapped_heading(x_pred + jax.nn.sigmoid(o) * r)
+    return wrap_heading(x_pred + jax.nn.sigmoid(o) * r)
 
 
 # The gyro's turn-on bias (0.1-0.5 deg/s on automotive and consumer MEMS) is constant over

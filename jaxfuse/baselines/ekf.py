@@ -261,10 +261,6 @@ def pd_solve(matrix: chex.Array, rhs: chex.Array) -> chex.Array:
     return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(matrix, lower=True), rhs)
 
 
-def _wrap_heading(state: chex.Array) -> chex.Array:
-    return state.at[..., 3].set(physics.wrap_angle(state[..., 3]))
-
-
 def masked_update(
     x_pred: chex.Array,
     cov: chex.Array,
@@ -507,7 +503,7 @@ def update(
             jnp.where(stand_in, jnp.exp(2.0 * params.log_chassis_speed_std), variance[2]))
         mask = mask.at[2].set(mask[2] | stand_in)
     x, cov = masked_update(x_pred, cov, residual, variance, mask.astype(cov.dtype))
-    return _wrap_heading(x), cov, accepted, rejected, noise
+    return physics.wrap_heading(x), cov, accepted, rejected, noise
 
 
 def cycle(
