@@ -24,6 +24,9 @@ from ``sys.argv``, after ``--config``: they work on a real command line.
 from __future__ import annotations
 
 import importlib
+import os
+import platform
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -122,9 +125,38 @@ def _parse_flags(argv: list[str]) -> list[str]:
         raise
 
 
-def run(main: Callable[[list[str]], Any]) -> None:
+HUGE_PAGES_TUNABLE = "glibc.malloc.hugetlb=1"
+HUGE_PAGES_OPT_OUT = "JAXFUSE_HUGE_PAGES"  # =0: run as started
+
+
+def with_huge_pages() -> None:
+    """Execute this command again (same process id and arguments) with glibc's malloc
+    asking for transparent huge pages, unless that is set already, opted out of
+    (``JAXFUSE_HUGE_PAGES=0``) or the process is not glibc on Linux.
+
+    XLA on a CPU allocates a step's large temporaries afresh on every call, and glibc
+    serves each with a new mapping, so every 4 KiB page of it faults on first touch. At
+    batch 256 a training step of the paper-sized model touched about 700 MB that way: in
+    a profile of MotionNet's backward, 184,000 page faults and 0.31 s of kernel time
+    per call (0.59 s wall); with ``glibc.malloc.hugetlb=1``, 690 faults and 0.46 s wall.
+    glibc reads its tunables only when a process starts, hence the exec.
+    """
+    tunables = os.environ.get("GLIBC_TUNABLES", "")
+    if (sys.platform != "linux" or platform.libc_ver()[0] != "glibc"
+            or os.environ.get(HUGE_PAGES_OPT_OUT) == "0" or "glibc.malloc.hugetlb" in tunables):
+        return
+    os.environ["GLIBC_TUNABLES"] = ":".join(filter(None, [tunables, HUGE_PAGES_TUNABLE]))
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.execv(sys.executable, sys.orig_argv)
+
+
+def run(main: Callable[[list[str]], Any], huge_pages: bool = False) -> None:
     """``app.run(main)`` with absl logging at WARNING unless ``--verbosity`` is given (Orbax
-    logs every save and restore at INFO), and ``--help`` exiting 0."""
+    logs every save and restore at INFO), and ``--help`` exiting 0. With ``huge_pages``
+    (the training commands), first :func:`with_huge_pages`."""
+    if huge_pages:
+        with_huge_pages()
 
     def quiet_main(argv):
         if not flags.FLAGS["verbosity"].present:

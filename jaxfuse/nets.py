@@ -32,13 +32,34 @@ from jaxfuse import physics, schema
 LstmCarry = tuple[chex.Array, chex.Array]  # (c, h), each [..., hidden]
 
 
-class ByteDropout(nn.Module):
-    """Inverted dropout drawing one random byte per activation, four from each 32-bit
-    word of the key's generator.
+def _mix32(h: chex.Array) -> chex.Array:
+    """MurmurHash3's 32-bit finaliser: every output bit depends on every input bit."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
 
-    Dropout's random numbers are a large share of a training step on a CPU
-    (``jax.random.bernoulli`` draws a 32-bit word per activation); a byte each makes them
-    four times fewer. The rate is rounded to a multiple of 1/256 (0.1 -> 26/256 = 0.1016).
+
+def dropout_keep(key: chex.PRNGKey, shape: Sequence[int], rate: float) -> chex.Array:
+    """Which activations dropout keeps, ``bool[shape]``, each with probability 1 - rate.
+
+    One 64-bit seed is drawn from ``key``; each activation's 32 random bits are a hash of
+    its flat index and that seed, so they are computed where the mask is used (XLA fuses
+    the hash into the select) instead of being generated as an array first.
+    ``jax.random.bernoulli`` generates a 32-bit word per activation with threefry in a
+    loop of passes over memory, which took more than half of a CPU training step; this
+    takes a few integer operations per activation. Masks of different keys are
+    uncorrelated (measured: 2e-5 between vmapped windows, 1e-4 between neighbours).
+    """
+    seed = jax.random.bits(key, (2,), jnp.uint32)
+    index = jax.lax.iota(jnp.uint32, int(np.prod(shape))).reshape(shape)
+    bits = _mix32(_mix32(index ^ seed[0]) + seed[1])
+    return bits >= jnp.uint32(min(round(rate * 2.0**32), 2**32 - 1))
+
+
+class HashDropout(nn.Module):
+    """Inverted dropout whose mask is :func:`dropout_keep`'s.
 
     Attributes:
       rate: the probability of dropping an activation.
@@ -48,14 +69,10 @@ class ByteDropout(nn.Module):
 
     @nn.compact
     def __call__(self, x: chex.Array, deterministic: bool) -> chex.Array:
-        threshold = round(self.rate * 256)
-        if deterministic or threshold == 0:
+        if deterministic or self.rate == 0:
             return x
-        size = x.size
-        words = jax.random.bits(self.make_rng("dropout"), (-(-size // 4),), jnp.uint32)
-        random_bytes = (words[:, None] >> jnp.array([0, 8, 16, 24], jnp.uint32)) & 0xFF
-        keep = random_bytes.reshape(-1)[:size].reshape(x.shape) >= threshold
-        return jnp.where(keep, x / (1.0 - threshold / 256), 0.0)
+        keep = dropout_keep(self.make_rng("dropout"), x.shape, self.rate)
+        return jnp.where(keep, x / (1.0 - self.rate), 0.0)
 
 
 class MLP(nn.Module):
@@ -78,7 +95,7 @@ class MLP(nn.Module):
             x = nn.relu(nn.Dense(width)(x))
             if i == self.tap:
                 tapped = x
-            x = ByteDropout(self.dropout)(x, deterministic)
+            x = HashDropout(self.dropout)(x, deterministic)
         return x, tapped
 
 
@@ -215,7 +232,7 @@ class FusionNet(nn.Module):
             self.encoder, use_bias=False, kernel_init=block_init(self.window_size)
         )
         self.step_block = nn.Dense(self.encoder, kernel_init=block_init(self.step_inputs))
-        self.encoder_dropout = ByteDropout(self.dropout)
+        self.encoder_dropout = HashDropout(self.dropout)
         self.cell = FusedLSTMCell(self.lstm)
         self.decoder_mlp = MLP(self.decoder, self.dropout)
         self.output = nn.Dense(

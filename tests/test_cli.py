@@ -104,3 +104,38 @@ def test_help_exits_zero_from_an_empty_directory(tmp_path, module, flag):
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert flag in out.stdout and "--config" in out.stdout  # shared flags listed too
+
+
+GLIBC_LINUX = sys.platform == "linux" and __import__("platform").libc_ver()[0] == "glibc"
+
+
+@pytest.mark.skipif(not GLIBC_LINUX, reason="huge pages are asked of glibc on Linux only")
+@pytest.mark.parametrize("tunables, opt_out, expected, execs", [
+    (None, None, "glibc.malloc.hugetlb=1", 1),
+    ("glibc.malloc.arena_max=2", None, "glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1", 1),
+    ("glibc.malloc.hugetlb=0", None, "glibc.malloc.hugetlb=0", 0),  # the caller's choice
+    (None, "0", None, 0),
+])
+def test_with_huge_pages_execs_once_with_the_tunable(tmp_path, tunables, opt_out, expected,
+                                                     execs):
+    script = tmp_path / "probe.py"
+    script.write_text(
+        "import os, sys\n"
+        "from jaxfuse import cli\n"
+        "print('start', os.getpid(), flush=True)\n"
+        "cli.with_huge_pages()\n"
+        "print('end', os.getpid(), os.environ.get('GLIBC_TUNABLES'), sys.argv[1:])\n")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("GLIBC_TUNABLES", cli.HUGE_PAGES_OPT_OUT)}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    if tunables is not None:
+        env["GLIBC_TUNABLES"] = tunables
+    if opt_out is not None:
+        env[cli.HUGE_PAGES_OPT_OUT] = opt_out
+    out = subprocess.run([sys.executable, str(script), "--x=1", "y"], env=env,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    starts = [line.split()[1] for line in lines if line.startswith("start")]
+    assert len(starts) == 1 + execs and len(set(starts)) == 1  # exec keeps the process id
+    assert lines[-1] == f"end {starts[0]} {expected} ['--x=1', 'y']"

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from configs import default, paper
 from jaxfuse import filter as jf
@@ -70,6 +71,20 @@ def test_dropout_only_in_training(model, params):
     train = model.apply(params, *frame, False, method="motion", rngs={"dropout": jax.random.key(0)})
     np.testing.assert_array_equal(eval_a[0], eval_b[0])
     assert not np.allclose(eval_a[1], train[1])
+
+
+@pytest.mark.parametrize("rate", [0.1, 0.5])
+def test_dropout_keep_rate_and_independence(rate):
+    keys = jax.random.split(jax.random.key(3), 64)
+    masks = np.asarray(jax.vmap(lambda k: nets.dropout_keep(k, (20, 128), rate))(keys))
+    assert masks.dtype == bool and masks.shape == (64, 20, 128)
+    assert abs(masks.mean() - (1 - rate)) < 0.01  # 164k draws: 4 sigma is 0.005 at 0.5
+    flat = masks.reshape(64, -1).astype(float)
+    # Masks of vmapped windows (consecutive keys) and of neighbouring activations.
+    assert abs(np.corrcoef(flat[:-1].ravel(), flat[1:].ravel())[0, 1]) < 0.02
+    assert abs(np.corrcoef(flat[:, :-1].ravel(), flat[:, 1:].ravel())[0, 1]) < 0.02
+    again = np.asarray(nets.dropout_keep(keys[5], (20, 128), rate))
+    np.testing.assert_array_equal(again, masks[5])
 
 
 def test_gnss_quality_inputs_flag_absent_fields():

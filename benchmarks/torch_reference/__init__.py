@@ -61,8 +61,8 @@ Where it differs from jaxfuse, and why:
   FusionNet's encoder stays one Linear over [R_n, window, innovation features], which
   jaxfuse holds as two blocks of the same matrix (:func:`load_params` joins them). The
   results are the same.
-* Dropout draws its own masks (torch's generator, not jax's bytes): the same rate
-  (rounded to 1/256 as ``nets.ByteDropout`` does) and scaling, different samples, so
+* Dropout draws its own masks (torch's generator, not ``nets.dropout_keep``'s hash): the
+  same rate and scaling, different samples, so
   training steps agree in distribution, not bit for bit.
 * No augmentation: jaxfuse's trainer randomises the receiver's reports
   (``jaxfuse.augment``) before each step, the reference's step trains on the batch as

@@ -204,7 +204,7 @@ class MLP(nn.Module):
         super().__init__()
         widths = (in_features, *hidden)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
-        self.dropout = nn.Dropout(round(dropout * 256) / 256)  # nets.ByteDropout's rate
+        self.dropout = nn.Dropout(dropout)
         self.tap = tap
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
