@@ -139,11 +139,13 @@ def with_huge_pages() -> None:
     batch 256 a training step of the paper-sized model touched about 700 MB that way: in
     a profile of MotionNet's backward, 184,000 page faults and 0.31 s of kernel time
     per call (0.59 s wall); with ``glibc.malloc.hugetlb=1``, 690 faults and 0.46 s wall.
-    glibc reads its tunables only when a process starts, hence the exec.
+    glibc reads its tunables only when a process starts, hence the exec. A program read
+    from standard input (``python - < script``) cannot be read again, so it runs as is.
     """
     tunables = os.environ.get("GLIBC_TUNABLES", "")
     if (sys.platform != "linux" or platform.libc_ver()[0] != "glibc"
-            or os.environ.get(HUGE_PAGES_OPT_OUT) == "0" or "glibc.malloc.hugetlb" in tunables):
+            or os.environ.get(HUGE_PAGES_OPT_OUT) == "0" or "glibc.malloc.hugetlb" in tunables
+            or sys.argv[0] in ("", "-")):
         return
     os.environ["GLIBC_TUNABLES"] = ":".join(filter(None, [tunables, HUGE_PAGES_TUNABLE]))
     sys.stdout.flush()

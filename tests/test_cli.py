@@ -139,3 +139,16 @@ def test_with_huge_pages_execs_once_with_the_tunable(tmp_path, tunables, opt_out
     starts = [line.split()[1] for line in lines if line.startswith("start")]
     assert len(starts) == 1 + execs and len(set(starts)) == 1  # exec keeps the process id
     assert lines[-1] == f"end {starts[0]} {expected} ['--x=1', 'y']"
+
+
+@pytest.mark.skipif(not GLIBC_LINUX, reason="huge pages are asked of glibc on Linux only")
+def test_with_huge_pages_leaves_a_program_read_from_stdin_alone():
+    probe = ("import os\nfrom jaxfuse import cli\nprint('start', flush=True)\n"
+             "cli.with_huge_pages()\nprint('end', os.environ.get('GLIBC_TUNABLES'))\n")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("GLIBC_TUNABLES", cli.HUGE_PAGES_OPT_OUT)}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    out = subprocess.run([sys.executable, "-"], input=probe, env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.splitlines() == ["start", "end None"]
