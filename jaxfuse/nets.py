@@ -46,10 +46,11 @@ def dropout_keep(key: chex.PRNGKey, shape: Sequence[int], rate: float) -> chex.A
 
     One 64-bit seed is drawn from ``key``; each activation's 32 random bits are a hash of
     its flat index and that seed, so they are computed where the mask is used (XLA fuses
-    the hash into the select) instead of being generated as an array first.
-    ``jax.random.bernoulli`` generates a 32-bit word per activation with threefry in a
-    loop of passes over memory, which took more than half of a CPU training step; this
-    takes a few integer operations per activation. Masks of different keys are
+    the hash into the select) instead of being generated as an array first. jax's
+    threefry writes its words with a loop of passes over memory: one word per four
+    activations (the byte masks used before) took 0.18 s of a 1.27 s paper-sized step at
+    batch 256 on a 2-core CPU, where this takes a few integer operations per activation
+    and the step's gradient costs what it does with dropout off. Masks of different keys are
     uncorrelated (measured: 2e-5 between vmapped windows, 1e-4 between neighbours).
     """
     seed = jax.random.bits(key, (2,), jnp.uint32)
