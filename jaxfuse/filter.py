@@ -11,8 +11,8 @@ One cycle (Fig. 3 of the paper):
    (:func:`jaxfuse.physics.rollout`).
 3. MeasurementNet and the classifier read the epoch; FusionNet reads R_n, the last m
    motion features (a window carried across cycles, so any R works, also R < m), the
-   normalised innovation (and its size and the prediction's time without a fix,
-   :func:`jaxfuse.nets.innovation_features`, :func:`unaided_clock`) and its hidden
+   normalised innovation (and its size, the prediction's time without a fix and the
+   chassis' speed, :func:`jaxfuse.nets.innovation_features`, :func:`unaided_clock`) and its hidden
    state, and the gated update gives X_upd. A fix with latency (data: ``gnss.latency``,
    per epoch) is compared with the prediction at its measurement time
    (:func:`jaxfuse.schema.state_at_fix`) and its innovation corrects X_pred; with no
@@ -295,7 +295,7 @@ def _update(
     c = jnp.asarray(model.innovation_scale, jnp.float32)
     cycle_s = jnp.sum(frames.dt)
     unaided_s = carry.unaided_s + cycle_s
-    innovation = nets.innovation_features(r, c, unaided_s)
+    innovation = nets.innovation_features(r, c, unaided_s, u[-1, 0])
 
     meas_lstm, feature, logits = model.apply(
         params, carry.measurement_lstm, features.measurement_encoding, method="measure"

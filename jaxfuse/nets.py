@@ -204,7 +204,7 @@ class FusionNet(nn.Module):
 
     Beside tilde r_n it reads the innovation's size on a log scale
     (:func:`jaxfuse.physics.innovation_size`), which tanh saturates away, and how long the
-    prediction has gone without a fix (:func:`innovation_features`).
+    prediction has gone without a fix and the speed (:func:`innovation_features`).
 
     A one-layer MLP encoder, an LSTM and a three-layer MLP decoder (two hidden layers and
     the output layer). The encoder's dense layer over [R_n, window, tilde r_n] is held as
@@ -354,7 +354,7 @@ class FusionModel(nn.Module):
         deterministic: bool = True,
     ):
         """FusionNet: (carry, R ``[..., Dm]``, projected window ``[..., encoder]``, the
-        innovation features ``[..., 9]`` of :func:`innovation_features`) -> (carry, o
+        innovation features ``[..., 10]`` of :func:`innovation_features`) -> (carry, o
         ``[..., 4]``)."""
         x = jnp.concatenate([measurement_feature, innovation_features], axis=-1)
         return self.fusion_net.step(carry, x, projected_window, deterministic)
@@ -381,22 +381,33 @@ class FusionModel(nn.Module):
         return zeros, zeros
 
 
-INNOVATION_FEATURES = 2 * schema.STATE_DIM + 1
+INNOVATION_FEATURES = 2 * schema.STATE_DIM + 2
 
 
-def innovation_features(r: chex.Array, c: chex.Array, unaided_s: chex.Array) -> chex.Array:
+def innovation_features(r: chex.Array, c: chex.Array, unaided_s: chex.Array,
+                        speed: chex.Array) -> chex.Array:
     """What FusionNet reads of the innovation r ``[..., 4]``: tilde r = tanh(r / c)
-    (``eq:inno``), log(1 + |r| / c), and log(1 + unaided_s / 1 s), ``[..., 9]``.
+    (``eq:inno``), log(1 + |r| / c), log(1 + unaided_s / 1 s) and log(1 + |speed| / 1 m/s),
+    ``[..., 10]``.
 
     ``unaided_s`` ``[...]`` is how long the prediction has run on the motion model alone
     (:func:`jaxfuse.filter.unaided_clock`). An EKF weighs an innovation against its
     prediction's covariance, which grows through an outage, so after a tunnel its gate
     opens to the fixes that re-acquire; FusionNet without it cannot tell a fix 40 m off
     after 2 min of dead reckoning (take it) from one 40 m off in open sky (refuse it).
+
+    ``speed`` ``[...]`` (m/s, the chassis') sets what a heading fix is worth: a single
+    antenna's course is the direction of its Doppler velocity, so its error is the Doppler
+    noise over the speed (0.1 m/s is 0.01 rad at 10 m/s, 0.1 rad at 1 m/s). An EKF reads
+    that from the reported std, which loggers do not report and modules state in their
+    own conventions; without the speed on a log scale (the chassis channels are scaled
+    for 15 m/s) the gain took 0.3 to 0.4 of courses 0.3 rad off at 1.4 m/s on held-out
+    drives, where the tuned EKF took almost none.
     """
     return jnp.concatenate(
         [physics.normalize_innovation(r, c), physics.innovation_size(r, c),
-         jnp.log1p(jnp.maximum(unaided_s, 0.0))[..., None]], axis=-1
+         jnp.log1p(jnp.maximum(unaided_s, 0.0))[..., None],
+         jnp.log1p(jnp.abs(speed))[..., None]], axis=-1
     )
 
 

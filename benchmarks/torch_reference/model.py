@@ -91,12 +91,14 @@ def gated_update(x_pred: torch.Tensor, o: torch.Tensor, r: torch.Tensor) -> torc
     return _with_wrapped_heading(x_pred + torch.sigmoid(o) * r)
 
 
-def innovation_features(r: torch.Tensor, c: torch.Tensor, unaided_s: torch.Tensor
-                        ) -> torch.Tensor:
+def innovation_features(r: torch.Tensor, c: torch.Tensor, unaided_s: torch.Tensor,
+                        speed: torch.Tensor) -> torch.Tensor:
     """What FusionNet reads of the innovation (``nets.innovation_features``): tanh(r / c),
-    log(1 + |r| / c) and log(1 + unaided_s), ``[..., 4], [...] -> [..., 9]``."""
+    log(1 + |r| / c), log(1 + unaided_s) and log(1 + |speed|),
+    ``[..., 4], [...], [...] -> [..., 10]``."""
     return torch.cat([torch.tanh(r / c), torch.log1p(r.abs() / c),
-                      torch.log1p(unaided_s.clamp(min=0.0))[..., None]], dim=-1)
+                      torch.log1p(unaided_s.clamp(min=0.0))[..., None],
+                      torch.log1p(speed.abs())[..., None]], dim=-1)
 
 
 def control_from_frames(frames: schema.SensorFrames) -> torch.Tensor:
@@ -342,7 +344,7 @@ class TorchFusionModel(nn.Module):
     def fuse(self, carry, feature: torch.Tensor, window: torch.Tensor,
              innovation: torch.Tensor):
         """FusionNet on R ``[..., Dm]``, the window ``[..., m, F]`` and the innovation
-        features ``[..., 9]`` (:func:`innovation_features`)."""
+        features ``[..., 10]`` (:func:`innovation_features`)."""
         x = torch.cat([feature, window.flatten(-2), innovation], dim=-1)
         return self.fusion_net(carry, x)
 
@@ -458,7 +460,7 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     r = state_difference(z, reference)
     cycle_s = p.dt.sum(-1)
     unaided_s = carry.unaided_s + cycle_s
-    innovation = innovation_features(r, tm.innovation_scale, unaided_s)
+    innovation = innovation_features(r, tm.innovation_scale, unaided_s, p.u[..., -1, 0])
 
     measurement_lstm, feature, logits = tm.measure(carry.measurement_lstm, p.measurement_input)
     fusion_lstm, o = tm.fuse(carry.fusion_lstm, feature, window, innovation)
