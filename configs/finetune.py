@@ -12,8 +12,9 @@ most of the validity term: a trained model's gains no longer need the supervisio
 keeps them from collapsing early in training, and at full weight those two terms (whose
 labels call most metre-level fixes invalid) pull the gains below what the absolute loss
 wants. Fine-tuned on 15 simulated drives of the held-out receiver (README, "Train on your
-own logs"), position RMSE on 5 others was 1.81 m with the default weights and 1.76 m with
-these.
+own logs"), position RMSE on 5 others was 1.735 m with the default weights and 1.680 m
+with these; the shipped model scores 1.517 m there zero-shot, so on that receiver
+fine-tuning does not pay.
 """
 
 from configs import default
