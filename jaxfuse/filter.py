@@ -12,8 +12,8 @@ One cycle (Fig. 3 of the paper):
 3. MeasurementNet and the classifier read the epoch; FusionNet reads R_n, the last m
    motion features (a window carried across cycles, so any R works, also R < m), the
    normalised innovation (and its size, the prediction's time without a fix and the
-   chassis' speed, :func:`jaxfuse.nets.innovation_features`, :func:`unaided_clock`) and its hidden
-   state, and the gated update gives X_upd. A fix with latency (data: ``gnss.latency``,
+   chassis' speed, :func:`jaxfuse.nets.innovation_features`, :func:`unaided_clock`) and
+   its hidden state, and the gated update gives X_upd. A fix with latency (data: ``gnss.latency``,
    per epoch) is compared with the prediction at its measurement time
    (:func:`jaxfuse.schema.state_at_fix`) and its innovation corrects X_pred; with no
    latency this is the paper's r = z - H X_pred.

@@ -96,3 +96,17 @@ def test_a_start_known_to_be_stale_takes_the_first_fixes(shipped):
         errors[age] = np.hypot(*(np.asarray(out.updated)[:, :2] - truth).T)
     assert errors[120.0][5] < 5.0, errors[120.0][:10]
     assert errors[0.0][5] > 20.0, errors[0.0][:10]
+
+
+def test_weights_of_another_layout_are_refused_by_name(tmp_path, shipped):
+    """Weights whose FusionNet read fewer inputs (an export of an earlier version) are
+    refused on load, naming the array, not in the first matmul."""
+    from configs import default
+
+    _, params, _ = shipped
+    fewer = jax.tree_util.tree_map_with_path(
+        lambda path, a: a[:-1] if "step_block" in jax.tree_util.keystr(path)
+        and a.ndim == 2 else a, params)
+    folder = pretrained.export(default.get_model_config(), fewer, tmp_path / "old")
+    with pytest.raises(ValueError, match=r"step_block.*expects"):
+        pretrained.load(folder)

@@ -84,4 +84,14 @@ def load(name_or_dir: str | Path = "default") -> tuple[nets.FusionModel, chex.Ar
         raise ValueError(f"{folder / _PARAMS}: damaged (its digest differs from model.json's)")
     model = nets.make_model(ml_collections.ConfigDict(record["model_config"]))
     template = jf.init_params(model, jax.random.key(0))
-    return model, serialization.from_bytes(template, data)
+    params = serialization.from_bytes(template, data)
+    # from_bytes keeps the stored arrays whatever their shapes; weights exported by a
+    # version whose networks read other inputs would fail later, in a matmul.
+    for (path, want), got in zip(jax.tree_util.tree_flatten_with_path(template)[0],
+                                 jax.tree.leaves(params), strict=True):
+        if want.shape != got.shape:
+            raise ValueError(
+                f"{folder / _PARAMS}: {jax.tree_util.keystr(path)} has shape "
+                f"{list(got.shape)}, this version of jaxfuse expects {list(want.shape)} "
+                f"for its model config; the weights come from another version")
+    return model, params
