@@ -12,7 +12,10 @@ VARIANT is one of
 
 All three train on a quarter of the default budget (8 + 5 epochs), so they compare with
 each other, not with the default model. Wild-fix injection stays on in all three (it is
-not part of the mixture).
+not part of the mixture). FusionNet's encoder is leaky (``model.fusion_encoder_negative_slope``
+0.01): with the default ReLU a quarter budget ended the masked mixture still on the
+plateau where every fix gets one constant gain, so the table measured how soon each
+variant left it rather than what it learned.
 """
 
 from configs import default
@@ -26,6 +29,7 @@ def get_config(variant: str = "mixture"):
     config = default.get_config()
     config.train.short_epochs = 8
     config.train.long_epochs = 5
+    config.model.fusion_encoder_negative_slope = 0.01
     if variant in ("no_mixture", "no_masking"):
         config.augment.mask_prob = 0.0
         config.augment.all_absent_prob = 0.0

@@ -24,6 +24,15 @@ def get_model_config() -> ml_collections.ConfigDict:
     m.fusion_decoder = (64, 32)
     m.motion_window = 20  # m of eq:fusion_net, fixed by the model
     m.dropout = 0.1
+    # FusionNet's encoder: ReLU (0), or leaky ReLU with this slope. The encoder is the LSTM's
+    # only input, and with ReLU and the paper's 1e-2 learning rate its units die early:
+    # runs that stuck with one constant gain for every fix kept 4 to 15 of 64 active, the
+    # shipped run 29. A leaky unit still passes a gradient, which Adam scales up: five leaky
+    # runs had their validation loss below 700 by step 400 (the shipped ReLU run by step
+    # 700; two collapsed ones never). But one full main job with 0.01 came out worse than
+    # the shipped ReLU model (README, "Where the learned filter loses, and where it
+    # wins"). configs/ablation.py uses 0.01.
+    m.fusion_encoder_negative_slope = 0.0
     # c of eq:inno: the innovation at which tanh starts to saturate (m, m, m/s, rad).
     m.innovation_scale = (5.0, 5.0, 1.0, 0.2)
     # sigmoid(-1) = 0.27: the untrained filter trusts GNSS a little, like a cautious EKF.

@@ -206,13 +206,14 @@ class FusionNet(nn.Module):
     (:func:`jaxfuse.physics.innovation_size`), which tanh saturates away, and how long the
     prediction has gone without a fix and the speed (:func:`innovation_features`).
 
-    A one-layer MLP encoder, an LSTM and a three-layer MLP decoder (two hidden layers and
-    the output layer). The encoder's dense layer over [R_n, window, tilde r_n] is held as
-    two blocks of one matrix: the window's block (:meth:`project_window`) depends on the
-    inputs alone, so the filter applies it to every cycle's window at once, outside the
-    recurrence; :meth:`step` adds the other block's product and runs the rest. Each block
-    is initialised with the variance of the whole layer (lecun normal over its full
-    fan-in), so the split changes nothing but the order of the sums.
+    A one-layer MLP encoder (ReLU, or leaky with ``encoder_negative_slope``), an LSTM and a
+    three-layer MLP decoder (two hidden layers and the output layer). The encoder's dense
+    layer over [R_n, window, tilde r_n] is held as two blocks of one matrix: the window's
+    block (:meth:`project_window`) depends on the inputs alone, so the filter applies it to
+    every cycle's window at once, outside the recurrence; :meth:`step` adds the other
+    block's product and runs the rest. Each block is initialised with the variance of the
+    whole layer (lecun normal over its full fan-in), so the split changes nothing but the
+    order of the sums.
     """
 
     encoder: int
@@ -221,7 +222,8 @@ class FusionNet(nn.Module):
     dropout: float
     gain_logit_init: float
     window_size: int  # m * F: the flattened window's width
-    step_inputs: int  # Dm + 9: R_n and the innovation features
+    step_inputs: int  # Dm + 10: R_n and the innovation features
+    encoder_negative_slope: float  # 0: ReLU
 
     def setup(self):
         fan_in = self.window_size + self.step_inputs
@@ -248,8 +250,10 @@ class FusionNet(nn.Module):
 
     def step(self, carry: LstmCarry, x: chex.Array, projected_window: chex.Array,
              deterministic: bool) -> tuple[LstmCarry, chex.Array]:
-        """x: ``[..., Dm + 9]`` = [R_n, innovation features]; returns (carry, o ``[..., 4]``)."""
-        hidden = nn.relu(self.step_block(x) + projected_window)
+        """x: ``[..., Dm + 10]`` = [R_n, innovation features]; returns (carry, o ``[..., 4]``)."""
+        hidden = self.step_block(x) + projected_window
+        slope = self.encoder_negative_slope
+        hidden = nn.relu(hidden) if slope == 0.0 else nn.leaky_relu(hidden, slope)
         hidden = self.encoder_dropout(hidden, deterministic)
         carry, h = self.cell(carry, hidden)
         h, _ = self.decoder_mlp(h, deterministic)
@@ -273,6 +277,8 @@ class FusionModel(nn.Module):
       innovation_scale: ``(4,)`` c of ``eq:inno`` (m, m, m/s, rad).
       gain_logit_init: initial o, so the untrained gain is sigmoid of it.
       dropout: rate in every MLP.
+      fusion_encoder_negative_slope: FusionNet's encoder activation, leaky ReLU with this
+        slope below zero (0: ReLU, the paper's MLP and the shipped model's).
     """
 
     imu_scale: Sequence[float]
@@ -289,6 +295,7 @@ class FusionModel(nn.Module):
     innovation_scale: Sequence[float]
     gain_logit_init: float
     dropout: float
+    fusion_encoder_negative_slope: float
 
     def setup(self):
         self.motion_net = MotionNet(self.motion_hidden, self.motion_feature_layer, self.dropout)
@@ -304,6 +311,7 @@ class FusionModel(nn.Module):
             self.gain_logit_init,
             window_size=self.motion_window * self.motion_feature_dim,
             step_inputs=self.measurement_lstm + INNOVATION_FEATURES,
+            encoder_negative_slope=self.fusion_encoder_negative_slope,
         )
 
     @property
@@ -480,4 +488,20 @@ def make_model(config: ml_collections.ConfigDict) -> FusionModel:
         innovation_scale=tuple(config.innovation_scale),
         gain_logit_init=config.gain_logit_init,
         dropout=config.dropout,
+        fusion_encoder_negative_slope=config.fusion_encoder_negative_slope,
     )
+
+
+# Model config fields added after models were saved with their configs, and the value
+# every model saved before the field existed was built with.
+_ADDED_FIELDS = {"fusion_encoder_negative_slope": 0.0}
+
+
+def with_added_fields(saved: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """A saved model config (a checkpoint's, shipped weights') completed with the fields
+    added since, at the values its model was built with."""
+    saved = ml_collections.ConfigDict(saved)
+    for key, value in _ADDED_FIELDS.items():
+        if key not in saved:
+            saved[key] = value
+    return saved

@@ -420,7 +420,7 @@ def checkpoint_model_config(checkpoint_dir: str | Path) -> ml_collections.Config
             except (OSError, ValueError, KeyError):
                 continue
             if "model_config" in meta:
-                return ml_collections.ConfigDict(meta["model_config"])
+                return nets.with_added_fields(meta["model_config"])
     return None
 
 

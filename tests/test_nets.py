@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import default, paper
+from configs import default, paper, tiny
 from jaxfuse import filter as jf
 from jaxfuse import nets, schema
 
@@ -40,13 +40,43 @@ def test_split_encoder_equals_one_dense_layer_over_the_concatenation(model, para
     kernel = np.concatenate([fusion["step_block"]["kernel"][: model.measurement_lstm],
                              fusion["window_block"]["kernel"],
                              fusion["step_block"]["kernel"][model.measurement_lstm :]])
-    single = np.maximum(np.concatenate([feature, window.ravel(), r]) @ kernel
-                        + fusion["step_block"]["bias"], 0.0)
+    pre = np.concatenate([feature, window.ravel(), r]) @ kernel + fusion["step_block"]["bias"]
+    slope = model.fusion_encoder_negative_slope
+    single = np.where(pre > 0, pre, slope * pre)
     split = model.apply(params, {"feature": feature, "window": window, "r": r},
-                        method=lambda m, x: jax.nn.relu(
+                        method=lambda m, x: jax.nn.leaky_relu(
                             m.fusion_net.step_block(jnp.concatenate([x["feature"], x["r"]]))
-                            + m.project_window(x["window"])))
+                            + m.project_window(x["window"]), slope))
     np.testing.assert_allclose(split, single, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("slope", [0.0, 0.01])
+def test_fusion_encoder_units_below_zero_learn_only_when_leaky(params, slope):
+    """Every encoder unit pushed below zero (a bias of -100): with ReLU (0) no gradient
+    reaches its weights and the gain is one constant whatever the innovation, for good
+    (the plateau some ReLU runs stuck on); leaky units still learn and still pass it."""
+    config = tiny.get_model_config()
+    config.fusion_encoder_negative_slope = slope
+    model = nets.make_model(config)
+    dead = jax.tree.map(lambda a: a, params)
+    bias = dead["params"]["fusion_net"]["step_block"]["bias"]
+    dead["params"]["fusion_net"]["step_block"]["bias"] = jnp.full_like(bias, -100.0)
+    carry = model.initial_lstm_carry(model.fusion_lstm)
+    feature = jnp.ones(model.measurement_lstm)
+    window = model.apply(dead, jnp.ones((20, model.motion_feature_dim)), method="project_window")
+
+    def gains(p, innovation):
+        _, o = model.apply(p, carry, feature, window, innovation, method="fuse")
+        return jax.nn.sigmoid(o)
+
+    innovation = jnp.linspace(-1.0, 1.0, nets.INNOVATION_FEATURES)
+    grad = jax.grad(lambda p: gains(p, innovation).sum())(dead)
+    per_unit = np.abs(grad["params"]["fusion_net"]["step_block"]["kernel"]).sum(axis=0)
+    change = np.abs(gains(dead, innovation) - gains(dead, -innovation)).max()
+    if slope == 0.0:
+        assert np.all(per_unit == 0.0) and change == 0.0
+    else:
+        assert np.all(per_unit > 0.0) and change > 0.0
 
 
 def test_untrained_model_is_dead_reckoning_with_configured_gain(model):
@@ -119,6 +149,16 @@ def test_innovation_features_layout():
     np.testing.assert_allclose(x[0, 4:8], np.log1p([2.0, 2.0, 0.5, 1.0]), rtol=1e-6)
     np.testing.assert_allclose(x[:, 8], np.log1p([3.0, 0.0]), rtol=1e-6)  # clock floored at 0
     np.testing.assert_allclose(x[:, 9], np.log1p([1.5, 20.0]), rtol=1e-6)
+
+
+def test_saved_model_configs_get_the_fields_added_since_at_their_old_values():
+    old = default.get_model_config()
+    del old["fusion_encoder_negative_slope"]  # saved before the field existed: ReLU
+    assert nets.with_added_fields(old).fusion_encoder_negative_slope == 0.0
+    assert nets.make_model(nets.with_added_fields(old)).fusion_encoder_negative_slope == 0.0
+    new = default.get_model_config()
+    new.fusion_encoder_negative_slope = 0.01
+    assert nets.with_added_fields(new.to_dict()).fusion_encoder_negative_slope == 0.01
 
 
 def test_widths_come_from_the_config():

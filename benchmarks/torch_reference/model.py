@@ -199,11 +199,13 @@ def gnss_quality_inputs(gnss: schema.GnssEpochs, solution_types: torch.Tensor) -
 
 
 class MLP(nn.Module):
-    """Linear -> ReLU -> Dropout per hidden layer; optionally also one hidden activation
-    (before its dropout), as ``nets.MLP``."""
+    """Linear -> ReLU (leaky with ``negative_slope``) -> Dropout per hidden layer; optionally
+    also one hidden activation (before its dropout), as ``nets.MLP``."""
 
-    def __init__(self, in_features: int, hidden, dropout: float, tap: int | None = None):
+    def __init__(self, in_features: int, hidden, dropout: float, tap: int | None = None,
+                 negative_slope: float = 0.0):
         super().__init__()
+        self.negative_slope = negative_slope
         widths = (in_features, *hidden)
         self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
         self.dropout = nn.Dropout(dropout)
@@ -212,7 +214,7 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         tapped = None
         for i, layer in enumerate(self.layers):
-            x = torch.relu(layer(x))
+            x = nn.functional.leaky_relu(layer(x), self.negative_slope)
             if i == self.tap:
                 tapped = x
             x = self.dropout(x)
@@ -279,9 +281,9 @@ class FusionNet(nn.Module):
     """Encoder, LSTM cell, decoder and output: ``[..., Dm + m F + 8]`` -> o ``[..., 4]``."""
 
     def __init__(self, in_features: int, encoder: int, lstm: int, decoder, dropout: float,
-                 gain_logit_init: float):
+                 gain_logit_init: float, encoder_negative_slope: float):
         super().__init__()
-        self.encoder = MLP(in_features, (encoder,), dropout)
+        self.encoder = MLP(in_features, (encoder,), dropout, negative_slope=encoder_negative_slope)
         self.cell = _lstm_cell(encoder, lstm)
         self.decoder = MLP(lstm, decoder, dropout)
         self.out = nn.Linear(decoder[-1], schema.STATE_DIM)
@@ -327,6 +329,7 @@ class TorchFusionModel(nn.Module):
             model.fusion_decoder,
             model.dropout,
             model.gain_logit_init,
+            model.fusion_encoder_negative_slope,
         )
 
     def frame_inputs(self, imu: torch.Tensor, chassis: torch.Tensor) -> torch.Tensor:

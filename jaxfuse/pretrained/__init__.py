@@ -58,7 +58,7 @@ def model_config(name_or_dir: str | Path = "default") -> ml_collections.ConfigDi
     """The model config the weights ``name`` (or exported into a directory) were built
     from (see :func:`load`)."""
     record = json.loads((_folder(name_or_dir) / _MODEL).read_text())
-    return ml_collections.ConfigDict(record["model_config"])
+    return nets.with_added_fields(record["model_config"])
 
 
 def is_export(path: str | Path) -> bool:
@@ -82,7 +82,7 @@ def load(name_or_dir: str | Path = "default") -> tuple[nets.FusionModel, chex.Ar
     data = (folder / _PARAMS).read_bytes()
     if hashlib.sha256(data).hexdigest() != record["params_sha256"]:
         raise ValueError(f"{folder / _PARAMS}: damaged (its digest differs from model.json's)")
-    model = nets.make_model(ml_collections.ConfigDict(record["model_config"]))
+    model = nets.make_model(nets.with_added_fields(record["model_config"]))
     template = jf.init_params(model, jax.random.key(0))
     params = serialization.from_bytes(template, data)
     # from_bytes keeps the stored arrays whatever their shapes; weights exported by a
