@@ -29,10 +29,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
     data = training_data.load(config, log_cache)
     training.train(config, workdir, data=data)
     trained = time.perf_counter()
-    # Recorded drives: the baselines are fitted on (a bounded sample of) the very segments
-    # the learned filter trained on; the simulator's splits are regenerated in full.
-    drives = (training_data.materialize(data.stages[::-1], config.logs.baseline_segments,
-                                        config.seed) if config.logs.train else None)
+    # The baselines are fitted on the very segments the learned filter trained on (of
+    # recorded drives, a bounded sample), not simulated or read again.
+    drives = training_data.baseline_drives_of(config, data)
     ekf_path, agrobot_dir = prepare.prepare_baselines(config, workdir / "baselines", drives)
     # The model comes from the checkpoint (with --init, the initial model's config).
     model, params = training.restore_params(workdir / "best", set_aside=False)

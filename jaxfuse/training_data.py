@@ -268,6 +268,18 @@ def materialize(stages, cap: int, seed: int) -> list[schema.Drive]:
     return out
 
 
+def baseline_drives_of(config: ml_collections.ConfigDict, data: TrainingData
+                       ) -> list[schema.Drive]:
+    """:func:`baseline_drives` from the training data already loaded by :func:`load`:
+    nothing read or simulated again. For the simulator, ``train_long`` is its training
+    rows followed by the validation rows that :func:`simulated` took off its end."""
+    if config.logs.train:
+        return materialize(data.stages[::-1], config.logs.baseline_segments, config.seed)
+    short, long_ = (as_segments(stage) for stage in data.stages)
+    whole_long = Mixture([long_, ArraySegments(data.validation)])
+    return [whole_long.take(np.arange(len(whole_long))), short.take(np.arange(len(short)))]
+
+
 def baseline_drives(config: ml_collections.ConfigDict, log_cache: str | Path
                     ) -> list[schema.Drive]:
     """What the tuned EKF and Agrobot are fitted on: the learned filter's training data,

@@ -7,7 +7,8 @@ import jax
 import numpy as np
 import pytest
 
-from jaxfuse import schema
+from configs import tiny
+from jaxfuse import schema, training_data
 from jaxfuse.sim import config, datasets
 
 
@@ -145,3 +146,14 @@ def test_paper_scale_counts():
         paper.test.num_segments,
     ) == (10719, 18869, 1062)
     assert (paper.train_short.duration_s, paper.train_long.duration_s) == (5.0, 20.0)
+
+
+def test_the_main_job_fits_baselines_on_the_splits_it_trained_on_without_simulating_again():
+    cfg = tiny.get_config()
+    got = training_data.baseline_drives_of(cfg, training_data.simulated(cfg))
+    want = training_data.baseline_drives(cfg, "no_logs")  # simulated afresh
+    assert len(got) == len(want) == 2
+    for g, w in zip(got, want, strict=True):
+        for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(w), strict=True):
+            assert a.dtype == b.dtype
+            np.testing.assert_array_equal(a, b)
