@@ -90,6 +90,20 @@ def test_exported_carry_says_how_old_its_start_is_and_its_gyro_bias(model, expor
     assert named["yaw_rate_bias"] == pytest.approx(0.003)
 
 
+def test_a_version_1_export_starts_without_a_gyro_bias_and_refuses_one(exported, drive):
+    """Exports written before the carry held the gyro bias estimate (version 1): a start
+    without one works, a start with one is refused, naming the field."""
+    spec = json.loads(json.dumps(exported.spec))
+    carry = spec["arrays"]["carry"]
+    carry["fields"] = [f for f in carry["fields"] if f["name"] != "yaw_rate_bias"]
+    old = deploy.ExportedFilter(spec, None, None, validate=True, device=exported.device)
+    named = old.unpack_carry(old.init_carry(drive.initial_state, unaided_s=7.0))
+    np.testing.assert_array_equal(named["state"], np.asarray(drive.initial_state, np.float32))
+    assert named["unaided_s"] == pytest.approx(7.0) and "yaw_rate_bias" not in named
+    with pytest.raises(ValueError, match=r"yaw_rate_bias.*version 1"):
+        old.init_carry(drive.initial_state, yaw_rate_bias=0.003)
+
+
 def test_filter_json_gives_shapes_channels_units_r_and_latency(exported_dir, model):
     spec = json.loads((exported_dir / export.SPEC_FILE).read_text())
     frames = spec["arrays"]["frames"]
