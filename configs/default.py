@@ -27,11 +27,11 @@ def get_model_config() -> ml_collections.ConfigDict:
     # FusionNet's encoder: ReLU (0), or leaky ReLU with this slope. The encoder is the LSTM's
     # only input, and with ReLU and the paper's 1e-2 learning rate its units die early:
     # runs that stuck with one constant gain for every fix kept 4 to 15 of 64 active, the
-    # shipped run 29. A leaky unit still passes a gradient, which Adam scales up: five leaky
-    # runs had their validation loss below 700 by step 400 (the shipped ReLU run by step
-    # 700; two collapsed ones never). But one full main job with 0.01 came out worse than
-    # the shipped ReLU model (README, "Where the learned filter loses, and where it
-    # wins"). configs/ablation.py uses 0.01.
+    # shipped run 29. A leaky unit still passes a gradient, which Adam scales up: five of
+    # six leaky runs had their validation loss below 700 by step 400 (the shipped ReLU run
+    # by step 700; two collapsed ones never). But full main jobs with 0.01 came out worse
+    # than with ReLU for both seeds tried (README, "Where the learned filter loses, and
+    # where it wins"). configs/ablation.py uses 0.01.
     m.fusion_encoder_negative_slope = 0.0
     # c of eq:inno: the innovation at which tanh starts to saturate (m, m, m/s, rad).
     m.innovation_scale = (5.0, 5.0, 1.0, 0.2)
