@@ -287,8 +287,7 @@ def baseline_drives(config: ml_collections.ConfigDict, log_cache: str | Path
     with ``config.logs.train``, at most ``config.logs.baseline_segments`` of each stage
     (:func:`materialize`; recorded drives cached in ``log_cache``)."""
     if config.logs.train:
-        stages = from_logs(config, log_cache).stages
-        return materialize(stages[::-1], config.logs.baseline_segments, config.seed)
+        return baseline_drives_of(config, from_logs(config, log_cache))
     from jaxfuse.sim import datasets
 
     return [datasets.generate_split(config.data, split)
