@@ -30,9 +30,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | Path) -
     training.train(config, workdir, data=data)
     trained = time.perf_counter()
     # The baselines are fitted on the very segments the learned filter trained on (of
-    # recorded drives, a bounded sample), not simulated or read again.
-    drives = training_data.baseline_drives_of(config, data)
-    ekf_path, agrobot_dir = prepare.prepare_baselines(config, workdir / "baselines", drives)
+    # recorded drives, a bounded sample), not simulated or read again; and only copied
+    # out of ``data`` where a baseline still has to be fitted.
+    ekf_path, agrobot_dir = prepare.prepare_baselines(
+        config, workdir / "baselines", lambda: training_data.baseline_drives_of(config, data))
     # The model comes from the checkpoint (with --init, the initial model's config).
     model, params = training.restore_params(workdir / "best", set_aside=False)
     test_logs = training_data.test_windows(config, log_cache)

@@ -32,7 +32,10 @@ def drives():
 
 
 def test_fits_once_then_refits_a_truncated_file(tmp_path, drives, capsys):
-    ekf_path, agrobot_dir = prepare.prepare_baselines(_config(), tmp_path, drives)
+    made = []  # drives may come from a function, called only when something is fitted
+    ekf_path, agrobot_dir = prepare.prepare_baselines(_config(), tmp_path,
+                                                      lambda: made.append(1) or drives)
+    assert made == [1]
     ekf.load_params(ekf_path)
     agrobot.load(agrobot_dir)
     weights = (agrobot_dir / agrobot.PARAMS_FILE).stat().st_mtime_ns
@@ -51,6 +54,8 @@ def test_fits_once_then_refits_a_truncated_file(tmp_path, drives, capsys):
 
     prepare.prepare_baselines(_config(), tmp_path, drives)  # all valid: nothing to do
     assert capsys.readouterr().out == ""
+    # Nor is a function that makes the drives called: nothing needs them.
+    prepare.prepare_baselines(_config(), tmp_path, lambda: pytest.fail("drives were made"))
 
 
 def test_lock_keeps_a_second_preparation_out(tmp_path, drives):

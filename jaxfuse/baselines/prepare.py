@@ -21,7 +21,7 @@ import json
 import os
 import socket
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import ml_collections
@@ -146,7 +146,7 @@ def agrobot_ready(directory: Path) -> bool:
 def prepare_baselines(
     config: ml_collections.ConfigDict,
     directory: Path,
-    drives: Sequence[schema.Drive] | None = None,
+    drives: Sequence[schema.Drive] | Callable[[], Sequence[schema.Drive]] | None = None,
     timeout_s: float = 3600.0,
 ) -> tuple[Path, Path]:
     """Fit the tuned EKF and train Agrobot into ``directory`` unless valid files are there.
@@ -156,9 +156,10 @@ def prepare_baselines(
         ``baselines.agrobot_max_windows``, ``loss`` and ``seed`` (and ``data`` when
         ``drives`` is None).
       directory: the folder (created if missing).
-      drives: batched training drives; None:
-        :func:`jaxfuse.training_data.baseline_drives` (made only if something has to be
-        fitted).
+      drives: batched training drives, or a function returning them; None:
+        :func:`jaxfuse.training_data.baseline_drives`. A function (and the default) is
+        called only if something has to be fitted: a resumed job whose baselines are
+        ready builds no copy of its training data.
       timeout_s: how long to wait for another process preparing the same folder.
 
     Returns:
@@ -179,6 +180,8 @@ def prepare_baselines(
             from jaxfuse import training_data
 
             drives = training_data.baseline_drives(config, directory / "log_cache")
+        elif (need_ekf or need_agrobot) and callable(drives):
+            drives = drives()
         if need_ekf:
             start = time.perf_counter()
             settings = fit_ekf.FitSettings(steps=b.ekf_fit_steps, seed=config.seed)
