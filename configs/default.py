@@ -93,6 +93,9 @@ def get_train_config() -> ml_collections.ConfigDict:
     # A trained model to start from (fine-tuning): a checkpoint folder or the name of
     # shipped weights ("default"); its model config replaces config.model. "": scratch.
     t.init = ""
+    # Modules left as they are (no update, no weight decay): e.g. ("motion_net",) to
+    # fine-tune only the measurement side on a new receiver. (): train them all.
+    t.frozen = ()
     return t
 
 

@@ -89,12 +89,32 @@ class Plan(NamedTuple):
 # The config.train fields the compiled train step depends on (make_optimizer's and the
 # parameters' moving average).
 OPTIMIZER_FIELDS = ("learning_rate", "warmup_steps", "grad_clip_norm", "weight_decay",
-                    "average_decay")
+                    "average_decay", "frozen")
+
+
+def frozen_labels(params: chex.ArrayTree, frozen) -> chex.ArrayTree:
+    """``"frozen"`` for every leaf under a module named in ``frozen`` (``motion_net``,
+    ``measurement_net``, ``classifier``, ``fusion_net``), ``"trained"`` for the rest.
+
+    Raises:
+      ValueError: a name in ``frozen`` that is no module of ``params``.
+    """
+    names = {getattr(key, "key", None) for path, _ in jax.tree_util.tree_leaves_with_path(params)
+             for key in path}
+    unknown = sorted(set(frozen) - names)
+    if unknown:
+        modules = sorted(params.get("params", params))
+        raise ValueError(f"config.train.frozen: {unknown[0]!r} is no module of the model; "
+                         f"expected names among {modules}")
+    return jax.tree_util.tree_map_with_path(
+        lambda path, _: "frozen" if any(getattr(k, "key", None) in frozen for k in path)
+        else "trained", params)
 
 
 def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
     """Global-norm clipping then AdamW with warm-up and cosine decay (reads
-    ``OPTIMIZER_FIELDS`` of ``train_config``)."""
+    ``OPTIMIZER_FIELDS`` of ``train_config``); the modules in ``train_config.frozen``
+    get no update (and no weight decay), and the clipping norm is over the others."""
     schedule = optax.warmup_cosine_decay_schedule(
         init_value=0.0,
         peak_value=train_config.learning_rate,
@@ -102,10 +122,15 @@ def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
         decay_steps=max(total_steps, 2),
         end_value=train_config.learning_rate * 1e-2,
     )
-    return optax.chain(
+    trained = optax.chain(
         optax.clip_by_global_norm(train_config.grad_clip_norm),
         optax.adamw(schedule, weight_decay=train_config.weight_decay),
     )
+    frozen = tuple(train_config.frozen)
+    if not frozen:
+        return trained
+    return optax.multi_transform({"trained": trained, "frozen": optax.set_to_zero()},
+                                 lambda params: frozen_labels(params, frozen))
 
 
 def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=None,

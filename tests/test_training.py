@@ -96,6 +96,24 @@ def test_compiled_steps_are_reused_for_the_same_settings_only():
     assert training.compiled_steps(tiny.get_config(), 11) is not first
 
 
+def test_frozen_modules_get_no_update_and_unknown_ones_are_named():
+    config = tiny.get_config().train
+    params = {"params": {"motion_net": {"w": np.ones(3, np.float32)},
+                         "fusion_net": {"w": np.ones(3, np.float32)}}}
+    grads = jax.tree.map(np.ones_like, params)
+    config.frozen = ("motion_net",)
+    optimizer = training.make_optimizer(config, total_steps=10)
+    state = optimizer.init(params)
+    for _ in range(3):
+        updates, state = optimizer.update(grads, state, params)
+        params = jax.tree.map(lambda p, u: p + u, params, updates)
+    np.testing.assert_array_equal(params["params"]["motion_net"]["w"], 1.0)
+    assert np.all(params["params"]["fusion_net"]["w"] < 1.0)
+    config.frozen = ("motion_nets",)
+    with pytest.raises(ValueError, match=r"config.train.frozen: 'motion_nets'.*fusion_net"):
+        training.make_optimizer(config, total_steps=10).init(params)
+
+
 def test_bad_batch_size_is_refused_with_the_field_named(data, tmp_path):
     config = tiny.get_config()
     config.train.batch_size = 1000
