@@ -13,8 +13,15 @@ keeps them from collapsing early in training, and at full weight those two terms
 labels call most metre-level fixes invalid) pull the gains below what the absolute loss
 wants. Fine-tuned on 15 simulated drives of the held-out receiver (README, "Train on your
 own logs"), position RMSE on 5 others was 1.735 m with the default weights and 1.680 m
-with these; the shipped model scores 1.517 m there zero-shot, so on that receiver
-fine-tuning does not pay.
+with these (every module trained); the shipped model scores 1.517 m there zero-shot.
+
+MotionNet is left as the simulator trained it (``train.frozen``): the simulator already
+varies the car (wheelbase, steering ratio, speed scale, IMU biases, scale factors and
+mounting) per route, and a new receiver changes nothing the motion step sees. Fine-tuned
+this way on the same 15 drives, 1.583 m on the 5 (all modules: 1.680 m), and on 45
+further drives of that receiver 1.824 m against the shipped model's 1.884 m (all
+modules: 1.842 m). For a car far outside that variety, train it too:
+``--config.train.frozen="()"``.
 """
 
 from configs import default
@@ -30,6 +37,7 @@ def get_config():
     t.short_epochs = 4
     t.long_epochs = 4
     t.checkpoint_every = 25
+    t.frozen = ("motion_net",)
     config.logs.sim_share = 0.25
     config.loss.gain_weight = (0.0,) * 4
     config.loss.validity_weight = 0.1
