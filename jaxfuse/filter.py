@@ -320,6 +320,7 @@ def _update(
         RECOVERY_HEADING)
     reset = jnp.stack([reset_xy, reset_xy, False, reset_psi])
     x_upd = jnp.where(reset, physics.gated_update(x_pred, jnp.full(4, jnp.inf), r), x_upd)
+    x_upd = x_upd.at[2].set(physics.speed_near_chassis(x_upd[2], u_hat[-1, 0]))
     gain = jnp.where(observed, jnp.where(reset, 1.0, w), 0.0)
 
     def hold(new, old):

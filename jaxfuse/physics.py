@@ -13,7 +13,9 @@ Equation labels refer to ``paper.tex``:
 * ``eq:fuse`` -> :func:`gated_update`.
 
 Not in the paper: :func:`yaw_rate_bias_update`, the gyro bias estimate both the learned
-filter and the tuned EKF subtract from the control's yaw rate.
+filter and the tuned EKF subtract from the control's yaw rate, and
+:func:`speed_near_chassis`, the band around the chassis' speed that the learned filter
+keeps its speed in.
 """
 
 from __future__ import annotations
@@ -185,6 +187,23 @@ def yaw_rate_bias_update(bias: chex.Array, heading_correction: chex.Array,
     blend = jnp.minimum(cycle_s / YAW_BIAS_STANDSTILL_TAU_S, 1.0)
     bias = jnp.where(stopped, bias + blend * (still_rate - bias), bias)
     return jnp.clip(bias, -YAW_BIAS_LIMIT, YAW_BIAS_LIMIT)
+
+
+# The state's speed integrates the forward acceleration (eq:pred_ctra), which a road's
+# grade or the IMU's mounting tilt offsets by up to ~1 m/s^2 (4 deg of pitch: 0.7 m/s^2).
+# While the gain refuses the GNSS speed (as it must for a single antenna's unsigned speed
+# when reversing), the speed drifts by that much every second, until every GNSS speed looks
+# wild and is refused for good: on held-out drives the learned filter ended 14 m/s off a
+# car creeping at 1 m/s. The chassis measures the speed itself, to a few percent.
+SPEED_BAND = (1.0, 0.1)  # m/s, and share of the chassis' |speed|
+
+
+def speed_near_chassis(speed: chex.Array, chassis_speed: chex.Array) -> chex.Array:
+    """``speed`` ``[...]`` clipped to within ``SPEED_BAND`` of ``chassis_speed`` ``[...]``
+    (m/s): the state's speed can follow the GNSS speed and the acceleration inside the
+    band, but not drift out of it."""
+    band = SPEED_BAND[0] + SPEED_BAND[1] * jnp.abs(chassis_speed)
+    return jnp.clip(speed, chassis_speed - band, chassis_speed + band)
 
 
 def without_yaw_rate_bias(u: chex.Array, bias: chex.Array) -> chex.Array:

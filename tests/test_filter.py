@@ -36,6 +36,7 @@ def test_zero_networks_give_dead_reckoning_and_half_gain(model, zero_params, dri
         else:
             r = jnp.zeros(4).at[2].set(u[n, -1, 0] - x_pred[2])
         expected = physics.gated_update(x_pred, jnp.zeros(4), r)
+        expected = expected.at[2].set(physics.speed_near_chassis(expected[2], u[n, -1, 0]))
         np.testing.assert_allclose(out.updated[n], expected, atol=1e-4)
         state = out.updated[n]
         bias = physics.yaw_rate_bias_update(bias, 0.5 * r[3], u[n, :, 2], u[n, :, 0],
@@ -334,6 +335,30 @@ def test_a_biased_gyro_is_estimated_from_the_heading_fixes(model, zero_params):
                                                  schema.drive_cycles(biased))
     expected = 0.01 * (1.0 - np.exp(-12.0 / physics.YAW_BIAS_TAU_S))
     assert float(final.yaw_rate_bias) == pytest.approx(expected, rel=0.25)
+
+
+def test_a_biased_accelerometer_cannot_drag_the_speed_off_the_chassis(model, zero_params):
+    """Gains that refuse every fix, and a forward acceleration 2 m/s^2 off (a steep grade):
+    dead reckoning alone would leave the speed 24 m/s off after 12 s; it stays within
+    SPEED_BAND of the chassis' speed."""
+    drive = synthetic_drive(num_cycles=60, seed=14)
+    chassis = np.asarray(drive.frames.chassis).copy()
+    chassis[..., schema.CHASSIS_ACCEL_FORWARD] += 2.0
+    gnss = drive.gnss._replace(available=np.ones(60, bool),
+                               z=np.asarray(schema.epoch_truth(drive), np.float32))
+    biased = drive._replace(frames=drive.frames._replace(chassis=chassis), gnss=gnss)
+    refusing = jax.tree_util.tree_map_with_path(
+        lambda path, p: p - 20.0 if "output" in jax.tree_util.keystr(path)
+        and "fusion_net" in jax.tree_util.keystr(path) and "bias" in jax.tree_util.keystr(path)
+        else p, zero_params)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    _, out = jax.jit(jf.run, static_argnums=0)(model, refusing, carry,
+                                               schema.drive_cycles(biased))
+    assert np.all(np.asarray(out.gain) < 1e-6)
+    chassis_speed = chassis[19::20, schema.CHASSIS_SPEED]
+    band = physics.SPEED_BAND[0] + physics.SPEED_BAND[1] * np.abs(chassis_speed)
+    offset = np.abs(np.asarray(out.updated)[:, 2] - chassis_speed)
+    assert np.all(offset <= band + 1e-4) and offset[-1] > 0.9 * band[-1]
 
 
 def test_isolated_wild_fixes_never_reset_the_filter(model, params):

@@ -139,3 +139,12 @@ def test_yaw_rate_bias_ignores_large_corrections_and_takes_standstills():
     grad = jax.grad(lambda b, c: update(b, c, np.zeros(20), moving, dt), argnums=(0, 1))(
         0.001, 0.001)
     assert np.all(np.isfinite(grad))
+
+
+def test_speed_near_chassis_clips_to_the_band_and_passes_what_is_inside():
+    chassis = jnp.array([0.0, 10.0, -2.0, 10.0])
+    speed = jnp.array([0.5, 13.0, 1.0, 10.5])
+    np.testing.assert_allclose(physics.speed_near_chassis(speed, chassis),
+                               [0.5, 12.0, -0.8, 10.5], rtol=1e-6)
+    grad = jax.grad(lambda v: physics.speed_near_chassis(v, chassis).sum())(speed)
+    np.testing.assert_array_equal(grad, [1.0, 0.0, 0.0, 1.0])

@@ -91,6 +91,12 @@ def gated_update(x_pred: torch.Tensor, o: torch.Tensor, r: torch.Tensor) -> torc
     return _with_wrapped_heading(x_pred + torch.sigmoid(o) * r)
 
 
+def speed_near_chassis(speed: torch.Tensor, chassis_speed: torch.Tensor) -> torch.Tensor:
+    """``physics.speed_near_chassis``: the speed clipped to the band around the chassis'."""
+    band = physics.SPEED_BAND[0] + physics.SPEED_BAND[1] * chassis_speed.abs()
+    return torch.clamp(speed, chassis_speed - band, chassis_speed + band)
+
+
 def innovation_features(r: torch.Tensor, c: torch.Tensor, unaided_s: torch.Tensor,
                         speed: torch.Tensor) -> torch.Tensor:
     """What FusionNet reads of the innovation (``nets.innovation_features``): tanh(r / c),
@@ -479,6 +485,9 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
         from_gnss[..., _HEADING], cycle_s, jf.RECOVERY_HEADING)
     reset = torch.stack([reset_xy, reset_xy, torch.zeros_like(reset_xy), reset_psi], dim=-1)
     x_upd = torch.where(reset, gated_update(x_pred, torch.full_like(o, math.inf), r), x_upd)
+    x_upd = torch.cat([x_upd[..., :_SPEED],
+                       speed_near_chassis(x_upd[..., _SPEED:_SPEED + 1], u_hat[..., -1, 0:1]),
+                       x_upd[..., _SPEED + 1:]], dim=-1)
     gain = torch.where(observed, torch.where(reset, 1.0, w), 0.0)
 
     def hold(new, old):
