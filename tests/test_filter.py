@@ -321,15 +321,21 @@ def test_a_lost_filter_recovers_to_consistent_fixes(model, params):
     assert error[0] > 50.0 and 0 < reset <= jf.RECOVERY_S * 5 + 1 and error[-1] < 1.0
 
 
+def _biased_with_true_fixes(seed, sensor, channel, offset):
+    """A 60-cycle drive, and the same with a fix at the truth every epoch and ``offset``
+    added to one channel of ``sensor`` (``"imu"`` or ``"chassis"``)."""
+    drive = synthetic_drive(num_cycles=60, seed=seed)
+    values = np.asarray(getattr(drive.frames, sensor)).copy()
+    values[..., channel] += offset
+    gnss = drive.gnss._replace(available=np.ones(60, bool),
+                               z=np.asarray(schema.epoch_truth(drive), np.float32))
+    return drive, drive._replace(frames=drive.frames._replace(**{sensor: values}), gnss=gnss)
+
+
 def test_a_biased_gyro_is_estimated_from_the_heading_fixes(model, zero_params):
     """The gyro reads 0.01 rad/s too much; with heading fixes at gain 1/2 (zero
     networks) the estimate grows towards it as b(t) = bias (1 - exp(-t / tau))."""
-    drive = synthetic_drive(num_cycles=60, seed=13)
-    imu = np.asarray(drive.frames.imu).copy()
-    imu[..., schema.IMU_GZ] += 0.01
-    gnss = drive.gnss._replace(available=np.ones(60, bool),
-                               z=np.asarray(schema.epoch_truth(drive), np.float32))
-    biased = drive._replace(frames=drive.frames._replace(imu=imu), gnss=gnss)
+    drive, biased = _biased_with_true_fixes(13, "imu", schema.IMU_GZ, 0.01)
     carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
     final, _ = jax.jit(jf.run, static_argnums=0)(model, zero_params, carry,
                                                  schema.drive_cycles(biased))
@@ -341,12 +347,7 @@ def test_a_biased_accelerometer_cannot_drag_the_speed_off_the_chassis(model, zer
     """Gains that refuse every fix, and a forward acceleration 2 m/s^2 off (a steep grade):
     dead reckoning alone would leave the speed 24 m/s off after 12 s; it stays within
     SPEED_BAND of the chassis' speed."""
-    drive = synthetic_drive(num_cycles=60, seed=14)
-    chassis = np.asarray(drive.frames.chassis).copy()
-    chassis[..., schema.CHASSIS_ACCEL_FORWARD] += 2.0
-    gnss = drive.gnss._replace(available=np.ones(60, bool),
-                               z=np.asarray(schema.epoch_truth(drive), np.float32))
-    biased = drive._replace(frames=drive.frames._replace(chassis=chassis), gnss=gnss)
+    drive, biased = _biased_with_true_fixes(14, "chassis", schema.CHASSIS_ACCEL_FORWARD, 2.0)
     refusing = jax.tree_util.tree_map_with_path(
         lambda path, p: p - 20.0 if "output" in jax.tree_util.keystr(path)
         and "fusion_net" in jax.tree_util.keystr(path) and "bias" in jax.tree_util.keystr(path)
@@ -355,7 +356,7 @@ def test_a_biased_accelerometer_cannot_drag_the_speed_off_the_chassis(model, zer
     _, out = jax.jit(jf.run, static_argnums=0)(model, refusing, carry,
                                                schema.drive_cycles(biased))
     assert np.all(np.asarray(out.gain) < 1e-6)
-    chassis_speed = chassis[19::20, schema.CHASSIS_SPEED]
+    chassis_speed = np.asarray(biased.frames.chassis)[19::20, schema.CHASSIS_SPEED]
     band = physics.SPEED_BAND[0] + physics.SPEED_BAND[1] * np.abs(chassis_speed)
     offset = np.abs(np.asarray(out.updated)[:, 2] - chassis_speed)
     assert np.all(offset <= band + 1e-4) and offset[-1] > 0.9 * band[-1]
