@@ -284,13 +284,15 @@ def _update(
     x_measured = schema.state_at_fix(carry.state, predicted, frames.dt, gnss.latency)
     available = schema.usable(gnss)
     from_gnss = available & jnp.isfinite(gnss.z)
-    # Where no usable GNSS speed exists (outages, tunnels, receivers without Doppler) the
-    # chassis measures the speed: its corrected control speed, compared with X_pred now.
+    # Where no usable GNSS speed exists (outages, tunnels, receivers without Doppler, a
+    # speed the chassis contradicts: see _run_block) the chassis measures the speed: its
+    # corrected control speed, compared with X_pred now.
     from_chassis = jnp.zeros(4, bool).at[2].set(~from_gnss[2])
     observed = from_gnss | from_chassis
     reference = jnp.where(from_gnss, x_measured, x_pred)
     z = jnp.where(from_gnss, gnss.z, reference)  # unobserved components: zero innovation
     z = jnp.where(from_chassis, u_hat[-1, 0], z)
+    z = z.at[3].set(physics.heading_of_course(z[3], reference[3], u[-1, 0]))
     r = physics.innovation(z, reference)
     c = jnp.asarray(model.innovation_scale, jnp.float32)
     cycle_s = jnp.sum(frames.dt)
@@ -361,6 +363,11 @@ def _run_block(
 ) -> tuple[FilterCarry, FilterOutputs]:
     """The input features of these cycles at once, then the scan of the recurrence."""
     num_cycles = cycles.frames.dt.shape[0]
+    # A GNSS speed the chassis' contradicts (stale, or a single antenna's unsigned speed
+    # while reversing) is no measurement, for the networks too: the tuned EKF drops it
+    # the same way, and the chassis stands in.
+    chassis_speed = cycles.frames.chassis[:, -1, schema.CHASSIS_SPEED]
+    cycles = cycles._replace(gnss=schema.without_contradicted_speed(cycles.gnss, chassis_speed))
     features = input_features(model, params, carry, cycles, dropout_rng)
     keys = None
     if dropout_rng is not None:

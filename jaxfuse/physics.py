@@ -13,9 +13,9 @@ Equation labels refer to ``paper.tex``:
 * ``eq:fuse`` -> :func:`gated_update`.
 
 Not in the paper: :func:`yaw_rate_bias_update`, the gyro bias estimate both the learned
-filter and the tuned EKF subtract from the control's yaw rate, and
-:func:`speed_near_chassis`, the band around the chassis' speed that the learned filter
-keeps its speed in.
+filter and the tuned EKF subtract from the control's yaw rate; for the learned filter,
+:func:`speed_near_chassis`, the band around the chassis' speed it keeps its speed in, and
+:func:`heading_of_course`, a course fix while reversing read as a heading.
 """
 
 from __future__ import annotations
@@ -204,6 +204,21 @@ def speed_near_chassis(speed: chex.Array, chassis_speed: chex.Array) -> chex.Arr
     band, but not drift out of it."""
     band = SPEED_BAND[0] + SPEED_BAND[1] * jnp.abs(chassis_speed)
     return jnp.clip(speed, chassis_speed - band, chassis_speed + band)
+
+
+REVERSING_SPEED = 0.5  # m/s of the chassis' signed speed below zero: reversing
+
+
+def heading_of_course(heading_fix: chex.Array, heading: chex.Array,
+                      chassis_speed: chex.Array) -> chex.Array:
+    """A heading fix ``[...]`` (rad) as a heading: a single antenna's course over ground
+    points backwards while the car reverses, so there a fix more than pi/2 from
+    ``heading`` ``[...]`` is turned by pi; a dual antenna's heading, near the car's own,
+    is left as it is, and so is every fix while ``chassis_speed`` ``[...]`` (m/s, signed)
+    says the car is not reversing."""
+    backwards = (chassis_speed < -REVERSING_SPEED) & (
+        jnp.abs(wrap_angle(heading_fix - heading)) > jnp.pi / 2)
+    return jnp.where(backwards, wrap_angle(heading_fix + jnp.pi), heading_fix)
 
 
 def without_yaw_rate_bias(u: chex.Array, bias: chex.Array) -> chex.Array:

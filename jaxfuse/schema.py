@@ -317,6 +317,30 @@ def has_geometry(gnss: GnssEpochs) -> chex.Array:
     return ~(gnss.dop >= NO_GEOMETRY_DOP) & ~(gnss.num_satellites < MIN_FIX_SATELLITES)
 
 
+# A GNSS speed counts as one only if it agrees with the chassis' speed within (absolute
+# m/s, fraction of the speed): wheel-speed scale errors are 1-2 %, a fix latency of 0.1 s
+# at 3 m/s^2 is 0.3 m/s (a harder brake only hands the speed to the chassis); a stale fix
+# repeats a speed the car left long ago, and a single antenna's unsigned speed reads
+# +|v| while the car reverses.
+SPEED_AGREEMENT = (0.75, 0.05)
+
+
+def speed_agrees(gnss: GnssEpochs, chassis_speed: chex.Array) -> chex.Array:
+    """``[...]`` bool: the fix's speed is within :data:`SPEED_AGREEMENT` of
+    ``chassis_speed`` (m/s) and physical (False where it is NaN)."""
+    z_v = jnp.where(jnp.isfinite(gnss.z[..., 2]), gnss.z[..., 2], jnp.inf)
+    tolerance = SPEED_AGREEMENT[0] + SPEED_AGREEMENT[1] * jnp.abs(chassis_speed)
+    return (jnp.abs(z_v - chassis_speed) <= tolerance) & (jnp.abs(z_v) <= MAX_SPEED)
+
+
+def without_contradicted_speed(gnss: GnssEpochs, chassis_speed: chex.Array) -> GnssEpochs:
+    """``gnss`` with NaN for each finite speed that disagrees with ``chassis_speed``
+    ``[...]`` (m/s, one per epoch; :func:`speed_agrees`)."""
+    z = jnp.asarray(gnss.z)
+    contradicted = jnp.isfinite(z[..., 2]) & ~speed_agrees(gnss, chassis_speed)
+    return gnss._replace(z=z.at[..., 2].set(jnp.where(contradicted, jnp.nan, z[..., 2])))
+
+
 def usable(gnss: GnssEpochs) -> chex.Array:
     """Epochs a filter updates with: a message whose flags do not deny its geometry."""
     return gnss.available & has_geometry(gnss)

@@ -27,13 +27,17 @@ def tiny_model_config():
     return tiny.get_model_config()
 
 
-def synthetic_drive(num_cycles: int, r: int = 20, seed: int = 0, batch: int | None = None):
-    """A smooth circular-ish drive with noisy GNSS, built without the simulator."""
+def synthetic_drive(num_cycles: int, r: int = 20, seed: int = 0, batch: int | None = None,
+                    reversing: bool = False):
+    """A smooth circular-ish drive with noisy GNSS, built without the simulator; with
+    ``reversing`` the car goes backwards all the way (signed speed, fixes of the car's own
+    speed and heading)."""
     rng = np.random.default_rng(seed)
     shape = () if batch is None else (batch,)
     t_steps = num_cycles * r
     dt = np.full((*shape, t_steps), 0.01, np.float32)
     speed = 8.0 + 2.0 * np.sin(np.linspace(0, 3, t_steps)) + rng.normal(0, 0.1, (*shape, 1))
+    speed = -speed if reversing else speed
     accel = np.gradient(speed, 0.01, axis=-1)
     yaw_rate = 0.1 * np.cos(np.linspace(0, 5, t_steps)) * np.ones((*shape, 1))
     psi0 = rng.uniform(-np.pi, np.pi, shape)
@@ -48,7 +52,7 @@ def synthetic_drive(num_cycles: int, r: int = 20, seed: int = 0, batch: int | No
     imu[..., 5] = yaw_rate
     chassis = rng.normal(0, 0.02, (*shape, t_steps, 10))
     chassis[..., 0] = speed
-    chassis[..., 1:5] = speed[..., None]
+    chassis[..., 1:5] = np.abs(speed)[..., None]  # tone wheels read no direction
     chassis[..., 7] = accel
     chassis[..., 9] = yaw_rate
     epoch_truth = truth[..., r - 1 :: r, :]

@@ -362,6 +362,28 @@ def test_a_biased_accelerometer_cannot_drag_the_speed_off_the_chassis(model, zer
     assert np.all(offset <= band + 1e-4) and offset[-1] > 0.9 * band[-1]
 
 
+def test_a_single_antennas_fixes_read_as_the_cars_while_reversing(model, zero_params):
+    """Reversing, a single antenna reports its unsigned speed and a course that points
+    backwards. The filter drops that speed (the chassis stands in) and turns the course:
+    with the zero networks, position and heading come out as with fixes of the car's own
+    signed speed and heading."""
+    drive = synthetic_drive(num_cycles=60, seed=15, reversing=True)
+    antenna_z = np.asarray(drive.gnss.z).copy()
+    antenna_z[:, 2] = np.abs(antenna_z[:, 2])
+    antenna_z[:, 3] = physics.wrap_angle(antenna_z[:, 3] + np.pi)
+    antenna = drive._replace(gnss=drive.gnss._replace(z=antenna_z))
+    run = jax.jit(jf.run, static_argnums=0)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    _, own = run(model, zero_params, carry, schema.drive_cycles(drive))
+    _, single = run(model, zero_params, carry, schema.drive_cycles(antenna))
+    keep = [0, 1, 3]
+    np.testing.assert_allclose(np.asarray(single.updated)[:, keep],
+                               np.asarray(own.updated)[:, keep], atol=1e-4)
+    measured = np.asarray(single.measurement)[:, 2]
+    np.testing.assert_allclose(measured, np.asarray(drive.frames.chassis)[19::20, 0], atol=0.2)
+    assert np.all(np.asarray(single.updated)[:, 2] < 0)
+
+
 def test_isolated_wild_fixes_never_reset_the_filter(model, params):
     drive = synthetic_drive(num_cycles=60, seed=12)
     z = np.asarray(schema.epoch_truth(drive), np.float32).copy()

@@ -148,3 +148,13 @@ def test_speed_near_chassis_clips_to_the_band_and_passes_what_is_inside():
                                [0.5, 12.0, -0.8, 10.5], rtol=1e-6)
     grad = jax.grad(lambda v: physics.speed_near_chassis(v, chassis).sum())(speed)
     np.testing.assert_array_equal(grad, [1.0, 0.0, 0.0, 1.0])
+
+
+def test_a_course_fix_while_reversing_is_turned_into_a_heading():
+    heading = jnp.array([0.1, 0.1, 0.1, 3.1])
+    fix = jnp.array([0.1 + np.pi, 0.12, 0.1 + np.pi, -3.1 + np.pi])
+    speed = jnp.array([-2.0, -2.0, 2.0, -0.2])
+    got = physics.heading_of_course(fix, heading, speed)
+    # reversing: turned; a dual antenna's heading: kept; forward or creeping: kept.
+    np.testing.assert_allclose(got, [0.1, 0.12, 0.1 + np.pi,
+                                     -3.1 + np.pi], atol=1e-6)

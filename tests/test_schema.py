@@ -45,3 +45,15 @@ def test_split_windows_start_each_window_from_the_truth_before_it(drive):
     np.testing.assert_array_equal(windows.frames.imu[2], drive.frames.imu[400:600])
     with pytest.raises(ValueError, match="multiple of R"):
         schema.split_windows(drive, 210)
+
+
+def test_a_gnss_speed_the_chassis_contradicts_is_dropped():
+    z = np.zeros((4, 4), np.float32)
+    z[:, 2] = [1.2, 1.2, 10.3, np.nan]  # unsigned while reversing; agreeing; agreeing; none
+    gnss = schema.GnssEpochs(z, np.full((4, 4), np.nan, np.float32), np.full(4, np.nan),
+                             np.full(4, np.nan), np.zeros(4, np.int32), np.ones(4, bool),
+                             np.zeros(4, np.float32))
+    chassis = np.array([-1.2, 1.0, 10.0, 3.0], np.float32)
+    got = np.asarray(schema.without_contradicted_speed(gnss, chassis).z)
+    np.testing.assert_array_equal(np.isnan(got[:, 2]), [True, False, False, True])
+    np.testing.assert_array_equal(got[1:3, 2], z[1:3, 2])

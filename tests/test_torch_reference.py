@@ -134,9 +134,9 @@ def test_loss_and_gradient_agree_with_jaxfuse(model, params, latency):
 
 
 def test_measurement_is_the_fix_or_the_chassis_speed(model, params):
-    """The measurement output: the fix's finite components on usable epochs, the cycle's
-    last corrected control speed where no usable GNSS speed exists, NaN elsewhere; gains
-    are zero exactly where nothing was measured."""
+    """The measurement output: the fix's finite components on usable epochs (less a speed
+    the chassis contradicts), the cycle's last corrected control speed where no usable
+    GNSS speed exists, NaN elsewhere; gains are zero exactly where nothing was measured."""
     cycles = tr.check_cycles(latency=0.085)
     tm = tr.from_jaxfuse(model, params)
     initial = torch.tensor([1.0, -2.0, 10.0, 0.5])
@@ -145,7 +145,9 @@ def test_measurement_is_the_fix_or_the_chassis_speed(model, params):
     with torch.no_grad():
         u_hat = tr.model.prepare(tm, torch_cycles.frames, torch_cycles.gnss).u_hat.numpy()
     measurement, gain = out.measurement.numpy(), out.gain.numpy()
-    z, used = cycles.gnss.z, np.asarray(schema.usable(cycles.gnss))
+    chassis_speed = np.asarray(cycles.frames.chassis)[:, -1, schema.CHASSIS_SPEED]
+    z = np.asarray(schema.without_contradicted_speed(cycles.gnss, chassis_speed).z)
+    used = np.asarray(schema.usable(cycles.gnss))
     from_gnss = used[:, None] & np.isfinite(z)
     assert (~from_gnss[:, 2]).any() and (used & np.isnan(z[:, 2])).any()
     np.testing.assert_array_equal(measurement[from_gnss], z[from_gnss])

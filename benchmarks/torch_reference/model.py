@@ -165,6 +165,26 @@ def usable(gnss: schema.GnssEpochs) -> torch.Tensor:
     return gnss.available & ~no_geometry
 
 
+def without_contradicted_speed(gnss: schema.GnssEpochs,
+                               chassis_speed: torch.Tensor) -> schema.GnssEpochs:
+    """``schema.without_contradicted_speed``: NaN for a finite GNSS speed that disagrees
+    with the chassis' speed ``[...]`` (``schema.speed_agrees``)."""
+    v = gnss.z[..., _SPEED]
+    tolerance = schema.SPEED_AGREEMENT[0] + schema.SPEED_AGREEMENT[1] * chassis_speed.abs()
+    agrees = ((v - chassis_speed).abs() <= tolerance) & (v.abs() <= schema.MAX_SPEED)
+    v = torch.where(torch.isfinite(v) & ~agrees, torch.nan, v)
+    return gnss._replace(z=torch.cat([gnss.z[..., :_SPEED], v[..., None],
+                                      gnss.z[..., _SPEED + 1:]], dim=-1))
+
+
+def heading_of_course(heading_fix: torch.Tensor, heading: torch.Tensor,
+                      chassis_speed: torch.Tensor) -> torch.Tensor:
+    """``physics.heading_of_course``: a course fix while reversing turned by pi."""
+    backwards = (chassis_speed < -physics.REVERSING_SPEED) & (
+        wrap_angle(heading_fix - heading).abs() > math.pi / 2)
+    return torch.where(backwards, wrap_angle(heading_fix + math.pi), heading_fix)
+
+
 def _present(value: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     present = torch.isfinite(value)
     return torch.where(present, value, 0.0), present.float()
@@ -391,6 +411,7 @@ def prepare(tm: TorchFusionModel, frames: schema.SensorFrames, gnss: schema.Gnss
     x = tm.frame_inputs(frames.imu, frames.chassis)
     delta_u, q = tm.motion_net(x)
     u = control_from_frames(frames)
+    gnss = without_contradicted_speed(gnss, frames.chassis[..., -1, schema.CHASSIS_SPEED])
     measurement_input = torch.cat([x[..., -1, :], tm.gnss_inputs(gnss)], dim=-1)
     return Prepared(u, u + delta_u, frames.dt, q, measurement_input, gnss.z, usable(gnss),
                     gnss.latency)  # eq:apply_res
@@ -466,6 +487,8 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     reference = torch.where(from_gnss, x_measured, x_pred)
     z = torch.where(from_gnss, p.z, reference)  # unobserved components: zero innovation
     z = torch.where(from_chassis, u_hat[..., -1, 0:1], z)
+    z = torch.cat([z[..., :_HEADING], heading_of_course(
+        z[..., _HEADING:], reference[..., _HEADING:], p.u[..., -1, 0:1])], dim=-1)
     r = state_difference(z, reference)
     cycle_s = p.dt.sum(-1)
     unaided_s = carry.unaided_s + cycle_s

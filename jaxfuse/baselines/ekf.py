@@ -80,11 +80,6 @@ RESET_AFTER_EPOCHS = 25.0  # 5 s of rejected fixes at 5 Hz before a reset to GNS
 # A fix counts towards a reset only if its DOP is below this (or unreported): receivers
 # flag the stale and dead-reckoned fixes they emit in tunnels with DOP 99.99.
 RESET_MAX_DOP = 10.0
-# A GNSS speed is used (and reset to) only if it agrees with the chassis' speed within
-# (absolute m/s, fraction of the speed): wheel-speed scale errors are 1-2 %, a fix
-# latency of 0.1 s at 3 m/s^2 is 0.3 m/s (a harder brake only hands the speed to the
-# chassis stand-in); a stale fix repeats a speed the car left long ago.
-RESET_SPEED_TOLERANCE = (0.75, 0.05)
 # Reported std is trusted within these bounds (m, m/s or rad): beyond them a receiver's
 # figure is garbage, and an infinite or zero variance would break the Cholesky solve.
 STD_RANGE = (1e-3, 1e4)
@@ -385,14 +380,6 @@ def predict(
     return predicted, symmetrize(cov)
 
 
-def speed_agrees(gnss: schema.GnssEpochs, speed_reference: chex.Array) -> chex.Array:
-    """``[]`` bool: the fix's speed is within :data:`RESET_SPEED_TOLERANCE` of the
-    chassis' speed ``speed_reference`` (m/s) and physical (False where it is NaN)."""
-    z_v = jnp.where(jnp.isfinite(gnss.z[2]), gnss.z[2], jnp.inf)
-    tolerance = RESET_SPEED_TOLERANCE[0] + RESET_SPEED_TOLERANCE[1] * jnp.abs(speed_reference)
-    return (jnp.abs(z_v - speed_reference) <= tolerance) & (jnp.abs(z_v) <= schema.MAX_SPEED)
-
-
 def reset_credible(
     gnss: schema.GnssEpochs, speed_reference: chex.Array | None = None
 ) -> chex.Array:
@@ -401,15 +388,16 @@ def reset_credible(
     A reset throws the filter's estimate away for the fix, so it needs more than the
     gate's own input: the fix must be measured (:func:`jaxfuse.schema.has_geometry`), with
     a DOP below :data:`RESET_MAX_DOP` (or unreported), and its speed must agree with the
-    chassis' speed (:func:`speed_agrees`): a stale or dead-reckoned fix repeats the speed
-    of its last real epoch, and a receiver that reports no DOP gives no other sign of it.
+    chassis' speed (:func:`jaxfuse.schema.speed_agrees`): a stale or dead-reckoned fix
+    repeats the speed of its last real epoch, and a receiver that reports no DOP gives no
+    other sign of it.
     ``speed_reference`` None: no speed check.
     """
     observed = gnss.available & jnp.isfinite(gnss.z)
     credible = observed & schema.has_geometry(gnss) & ~(gnss.dop >= RESET_MAX_DOP)
     if speed_reference is None:
         return credible
-    return credible.at[2].set(credible[2] & speed_agrees(gnss, speed_reference))
+    return credible.at[2].set(credible[2] & schema.speed_agrees(gnss, speed_reference))
 
 
 def update(
@@ -431,7 +419,8 @@ def update(
     2. Measured: with ``params.geometry_gate`` on, a fix whose own flags say there was no
        geometry (``~schema.has_geometry``) is no measurement at all, whatever its std;
        with ``params.chassis_speed`` on, neither is a GNSS speed that disagrees with the
-       chassis' (:func:`speed_agrees`; a stale fix from a receiver that flags nothing).
+       chassis' (:func:`jaxfuse.schema.speed_agrees`; a stale fix from a receiver that
+       flags nothing).
     3. Accepted: measured and inside the gate (nis <= ``params.gate``), or reset.
     4. Reset: measured, credible (:func:`reset_credible`) and rejected on
        ``params.gate_timeout`` consecutive credible epochs: the component takes the fix.
@@ -467,7 +456,7 @@ def update(
     measured = observed & (schema.has_geometry(gnss) | (params.geometry_gate < 0.5))
     if speed_reference is not None:
         # With the chassis' speed at hand, a GNSS speed far from it is no measurement.
-        agrees = speed_agrees(gnss, speed_reference) | (params.chassis_speed < 0.5)
+        agrees = schema.speed_agrees(gnss, speed_reference) | (params.chassis_speed < 0.5)
         measured = measured.at[2].set(measured[2] & agrees)
     z = jnp.where(observed, gnss.z, x_measured)  # before any arithmetic: no NaN in gradients
     residual = physics.innovation(z, x_measured)
