@@ -93,22 +93,20 @@ OPTIMIZER_FIELDS = ("learning_rate", "warmup_steps", "grad_clip_norm", "weight_d
 
 
 def frozen_labels(params: chex.ArrayTree, frozen) -> chex.ArrayTree:
-    """``"frozen"`` for every leaf under a module named in ``frozen`` (``motion_net``,
+    """``"frozen"`` for every leaf of the modules named in ``frozen`` (``motion_net``,
     ``measurement_net``, ``classifier``, ``fusion_net``), ``"trained"`` for the rest.
 
     Raises:
       ValueError: a name in ``frozen`` that is no module of ``params``.
     """
-    names = {getattr(key, "key", None) for path, _ in jax.tree_util.tree_leaves_with_path(params)
-             for key in path}
-    unknown = sorted(set(frozen) - names)
+    modules = params["params"]
+    unknown = sorted(set(frozen) - set(modules))
     if unknown:
-        modules = sorted(params.get("params", params))
         raise ValueError(f"config.train.frozen: {unknown[0]!r} is no module of the model; "
-                         f"expected names among {modules}")
-    return jax.tree_util.tree_map_with_path(
-        lambda path, _: "frozen" if any(getattr(k, "key", None) in frozen for k in path)
-        else "trained", params)
+                         f"expected names among {sorted(modules)}")
+    return {"params": {name: jax.tree.map(lambda _, n=name: "frozen" if n in frozen
+                                          else "trained", module)
+                       for name, module in modules.items()}}
 
 
 def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):

@@ -176,12 +176,13 @@ def prepare_baselines(
     with directory_lock(directory, timeout_s):
         # Checked again under the lock: another process may have just written them.
         need_ekf, need_agrobot = not ekf_ready(ekf_path), not agrobot_ready(agrobot_dir)
-        if (need_ekf or need_agrobot) and drives is None:
-            from jaxfuse import training_data
+        if need_ekf or need_agrobot:
+            if drives is None:
+                from jaxfuse import training_data
 
-            drives = training_data.baseline_drives(config, directory / "log_cache")
-        elif (need_ekf or need_agrobot) and callable(drives):
-            drives = drives()
+                drives = training_data.baseline_drives(config, directory / "log_cache")
+            elif callable(drives):
+                drives = drives()
         if need_ekf:
             start = time.perf_counter()
             settings = fit_ekf.FitSettings(steps=b.ekf_fit_steps, seed=config.seed)
