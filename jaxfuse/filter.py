@@ -365,9 +365,10 @@ def _run_block(
     num_cycles = cycles.frames.dt.shape[0]
     # A GNSS speed the chassis' contradicts (stale, or a single antenna's unsigned speed
     # while reversing) is no measurement, for the networks too: the tuned EKF drops it
-    # the same way, and the chassis stands in.
+    # the same way, and the chassis stands in. Nor is a heading too vague to be worth a
+    # gain (a course at walking pace), which the tuned EKF weighs by its std instead.
     chassis_speed = cycles.frames.chassis[:, -1, schema.CHASSIS_SPEED]
-    cycles = cycles._replace(gnss=schema.without_contradicted_speed(cycles.gnss, chassis_speed))
+    cycles = cycles._replace(gnss=schema.screened(cycles.gnss, chassis_speed))
     features = input_features(model, params, carry, cycles, dropout_rng)
     keys = None
     if dropout_rng is not None:

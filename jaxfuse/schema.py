@@ -341,6 +341,46 @@ def without_contradicted_speed(gnss: GnssEpochs, chassis_speed: chex.Array) -> G
     return gnss._replace(z=z.at[..., 2].set(jnp.where(contradicted, jnp.nan, z[..., 2])))
 
 
+# A heading fix worth less than this (rad, 1 sigma) is no measurement. A single antenna's
+# course is the direction of its Doppler velocity, so its error is the Doppler noise over
+# the speed: at walking pace tenths of a radian. The tuned EKF weighs courses by their
+# std; the learned gain, trained on courses from 1.5 m/s at most (the SPP and phone
+# receivers), took 0.3 to 0.5 of courses 0.05 to 0.15 rad off below 2 m/s on drives from
+# outside the simulator, and held their error through the stop that followed. A fix
+# counts as vague only where both its reported std (if any) and the std of a Doppler
+# course at the chassis' speed (COURSE_DOPPLER_STD over it) exceed this: a dual antenna's
+# heading stays at any speed, and a receiver that states a 95 % figure loses no more
+# courses than one that states none (below 2 m/s).
+MAX_HEADING_STD = 0.05
+COURSE_DOPPLER_STD = 0.1  # m/s: Doppler speed noise, 0.03 open sky to 0.1-0.5 in canyons
+
+
+def heading_std(gnss: GnssEpochs, chassis_speed: chex.Array) -> chex.Array:
+    """``[...]`` the heading fix's std as :func:`without_vague_heading` reads it (rad): the
+    smaller of the reported one and that of a Doppler course at ``chassis_speed`` (m/s),
+    :data:`COURSE_DOPPLER_STD` over the speed; the latter alone where none is reported."""
+    reported = jnp.asarray(gnss.std)[..., 3]
+    implied = COURSE_DOPPLER_STD / jnp.maximum(jnp.abs(chassis_speed), 1e-3)
+    return jnp.where(jnp.isfinite(reported) & (reported > 0),
+                     jnp.minimum(reported, implied), implied)
+
+
+def without_vague_heading(gnss: GnssEpochs, chassis_speed: chex.Array) -> GnssEpochs:
+    """``gnss`` with NaN for each heading fix whose std (:func:`heading_std`) exceeds
+    :data:`MAX_HEADING_STD`; ``chassis_speed`` ``[...]`` m/s, one per epoch."""
+    z = jnp.asarray(gnss.z)
+    vague = heading_std(gnss, chassis_speed) > MAX_HEADING_STD
+    return gnss._replace(z=z.at[..., 3].set(jnp.where(vague, jnp.nan, z[..., 3])))
+
+
+def screened(gnss: GnssEpochs, chassis_speed: chex.Array) -> GnssEpochs:
+    """``gnss`` as the learned filter reads it: without the speeds the chassis' speed
+    ``[...]`` (m/s, one per epoch) contradicts and without vague headings
+    (:func:`without_contradicted_speed`, :func:`without_vague_heading`)."""
+    return without_vague_heading(without_contradicted_speed(gnss, chassis_speed),
+                                 chassis_speed)
+
+
 def usable(gnss: GnssEpochs) -> chex.Array:
     """Epochs a filter updates with: a message whose flags do not deny its geometry."""
     return gnss.available & has_geometry(gnss)

@@ -61,7 +61,7 @@ def synthetic_drive(num_cycles: int, r: int = 20, seed: int = 0, batch: int | No
     z = np.where(available[..., None], z, np.nan)
     gnss = schema.GnssEpochs(
         z=z.astype(np.float32),
-        std=np.full(z.shape, 0.5, np.float32),
+        std=np.broadcast_to(np.float32([0.5, 0.5, 0.5, 0.02]), z.shape).copy(),
         num_satellites=np.full(available.shape, 15.0, np.float32),
         dop=np.full(available.shape, 1.2, np.float32),
         solution_type=np.full(available.shape, int(schema.SolutionType.SINGLE), np.int32),

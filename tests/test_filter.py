@@ -384,6 +384,30 @@ def test_a_single_antennas_fixes_read_as_the_cars_while_reversing(model, zero_pa
     assert np.all(np.asarray(single.updated)[:, 2] < 0)
 
 
+def test_a_course_at_walking_pace_is_no_heading_measurement(model, zero_params):
+    """Courses 0.3 rad off with no std: at 1 m/s (a Doppler course's std 0.1 rad) the
+    filter runs as without them, at 8 m/s they move its heading (zero networks: gain 0.5)."""
+    drive = synthetic_drive(num_cycles=30, seed=16)
+    z = np.asarray(drive.gnss.z).copy()
+    z[:, 3] += 0.3
+    std = np.asarray(drive.gnss.std).copy()
+    std[:, 3] = np.nan
+    without = z.copy()
+    without[:, 3] = np.nan
+    run = jax.jit(jf.run, static_argnums=0)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+
+    def heading(chassis_speed, fixes):
+        chassis = np.asarray(drive.frames.chassis).copy()
+        chassis[..., 0] = chassis_speed
+        moved = drive._replace(frames=drive.frames._replace(chassis=chassis),
+                               gnss=drive.gnss._replace(z=fixes, std=std))
+        return np.asarray(run(model, zero_params, carry, schema.drive_cycles(moved))[1].updated)
+
+    np.testing.assert_array_equal(heading(1.0, z), heading(1.0, without))
+    assert np.abs(heading(8.0, z) - heading(8.0, without))[:, 3].max() > 0.1
+
+
 def test_isolated_wild_fixes_never_reset_the_filter(model, params):
     drive = synthetic_drive(num_cycles=60, seed=12)
     z = np.asarray(schema.epoch_truth(drive), np.float32).copy()

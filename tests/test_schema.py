@@ -57,3 +57,22 @@ def test_a_gnss_speed_the_chassis_contradicts_is_dropped():
     got = np.asarray(schema.without_contradicted_speed(gnss, chassis).z)
     np.testing.assert_array_equal(np.isnan(got[:, 2]), [True, False, False, True])
     np.testing.assert_array_equal(got[1:3, 2], z[1:3, 2])
+
+
+def test_a_heading_too_vague_for_a_gain_is_dropped():
+    """Vague where both the reported std (if any) and a Doppler course's std at the
+    chassis' speed (0.1 m/s over it: above 0.05 rad below 2 m/s) exceed 0.05 rad."""
+    z = np.zeros((6, 4), np.float32)
+    z[:, 3] = [0.3, 0.3, 0.3, 0.3, 0.3, np.nan]
+    std = np.full((6, 4), np.nan, np.float32)
+    std[:, 3] = [0.003, 0.2, 0.2, np.nan, np.nan, np.nan]  # dual antenna at a stop; a 95 %
+    # figure at 20 m/s; vague at 1 m/s; none at 1.5 m/s; none reversing at 3 m/s; no fix
+    gnss = schema.GnssEpochs(z, std, np.full(6, np.nan), np.full(6, np.nan),
+                             np.zeros(6, np.int32), np.ones(6, bool), np.zeros(6, np.float32))
+    chassis = np.array([0.0, 20.0, 1.0, 1.5, -3.0, 10.0], np.float32)
+    z[:, 2] = chassis  # speeds the chassis agrees with: screened keeps them
+    np.testing.assert_allclose(np.asarray(schema.heading_std(gnss, chassis))[:5],
+                               [0.003, 0.005, 0.1, 0.1 / 1.5, 0.1 / 3.0], rtol=1e-6)
+    got = np.asarray(schema.screened(gnss, chassis).z)
+    np.testing.assert_array_equal(np.isnan(got[:, 3]), [False, False, True, True, False, True])
+    np.testing.assert_array_equal(got[:, :3], z[:, :3])

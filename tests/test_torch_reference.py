@@ -146,7 +146,7 @@ def test_measurement_is_the_fix_or_the_chassis_speed(model, params):
         u_hat = tr.model.prepare(tm, torch_cycles.frames, torch_cycles.gnss).u_hat.numpy()
     measurement, gain = out.measurement.numpy(), out.gain.numpy()
     chassis_speed = np.asarray(cycles.frames.chassis)[:, -1, schema.CHASSIS_SPEED]
-    z = np.asarray(schema.without_contradicted_speed(cycles.gnss, chassis_speed).z)
+    z = np.asarray(schema.screened(cycles.gnss, chassis_speed).z)
     used = np.asarray(schema.usable(cycles.gnss))
     from_gnss = used[:, None] & np.isfinite(z)
     assert (~from_gnss[:, 2]).any() and (used & np.isnan(z[:, 2])).any()

@@ -177,6 +177,19 @@ def without_contradicted_speed(gnss: schema.GnssEpochs,
                                       gnss.z[..., _SPEED + 1:]], dim=-1))
 
 
+def without_vague_heading(gnss: schema.GnssEpochs,
+                          chassis_speed: torch.Tensor) -> schema.GnssEpochs:
+    """``schema.without_vague_heading``: NaN for a heading fix whose std (``schema.
+    heading_std``: the smaller of the reported one and ``COURSE_DOPPLER_STD`` over the
+    chassis' speed ``[...]``) exceeds ``MAX_HEADING_STD``."""
+    reported = gnss.std[..., _HEADING]
+    implied = schema.COURSE_DOPPLER_STD / chassis_speed.abs().clamp_min(1e-3)
+    std = torch.where(torch.isfinite(reported) & (reported > 0),
+                      torch.minimum(reported, implied), implied)
+    psi = torch.where(std > schema.MAX_HEADING_STD, torch.nan, gnss.z[..., _HEADING])
+    return gnss._replace(z=torch.cat([gnss.z[..., :_HEADING], psi[..., None]], dim=-1))
+
+
 def heading_of_course(heading_fix: torch.Tensor, heading: torch.Tensor,
                       chassis_speed: torch.Tensor) -> torch.Tensor:
     """``physics.heading_of_course``: a course fix while reversing turned by pi."""
@@ -411,7 +424,8 @@ def prepare(tm: TorchFusionModel, frames: schema.SensorFrames, gnss: schema.Gnss
     x = tm.frame_inputs(frames.imu, frames.chassis)
     delta_u, q = tm.motion_net(x)
     u = control_from_frames(frames)
-    gnss = without_contradicted_speed(gnss, frames.chassis[..., -1, schema.CHASSIS_SPEED])
+    chassis_speed = frames.chassis[..., -1, schema.CHASSIS_SPEED]
+    gnss = without_vague_heading(without_contradicted_speed(gnss, chassis_speed), chassis_speed)
     measurement_input = torch.cat([x[..., -1, :], tm.gnss_inputs(gnss)], dim=-1)
     return Prepared(u, u + delta_u, frames.dt, q, measurement_input, gnss.z, usable(gnss),
                     gnss.latency)  # eq:apply_res
