@@ -42,10 +42,15 @@ def packed(drive):
 
 
 def _assert_outputs_equal(exported, packed_outputs, outputs):
+    """Each output field within 1e-6 of its own scale (at least 1): one float32 rounding
+    of a logit of 4 is already 5e-7, and the exported step, its weights constants, rounds
+    some sums in another order than the in-process step."""
     got = exported.unpack_outputs(packed_outputs)
     for name in FIELDS:
-        np.testing.assert_allclose(got[name], np.asarray(getattr(outputs, name)),
-                                   err_msg=name, **TOLERANCE)
+        want = np.asarray(getattr(outputs, name))
+        scale = max(1.0, float(np.nanmax(np.abs(want), initial=0.0)))
+        np.testing.assert_allclose(got[name], want, err_msg=name, rtol=TOLERANCE["rtol"],
+                                   atol=TOLERANCE["atol"] * scale)
 
 
 def test_exported_step_equals_the_in_process_step_over_a_drive(model, params, drive,
@@ -207,6 +212,10 @@ def test_export_command_on_the_shipped_weights(tmp_path):
     cycles = schema.drive_cycles(drive)
     frames, gnss = (np.asarray(a) for a in export.pack_cycles(cycles))
     carry = jf.init_carry(model, drive.initial_state)
-    _, out = jf.make_run(model)(params, carry, cycles)
+    step, steps = jf.make_step(model), []
+    for n in range(cycles.frames.dt.shape[0]):  # step against step: the same fusions
+        carry, out = step(params, carry, jf.CycleInputs(*jax.tree.map(lambda a, n=n: a[n],
+                                                                      tuple(cycles))))
+        steps.append(out)
     _, packed_out = f.run(f.init_carry(drive.initial_state), frames, gnss)
-    _assert_outputs_equal(f, packed_out, out)
+    _assert_outputs_equal(f, packed_out, jax.tree.map(lambda *a: jnp.stack(a), *steps))
