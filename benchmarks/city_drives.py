@@ -15,6 +15,7 @@ to 1.8 m in open sky, 4 to 9 m in canyon stretches) plus 0.25 m white and rare j
 reporting an optimistic std, satellites, DOP and a Doppler speed and course (none below
 0.8 m/s) with the std of a 0.1 m/s Doppler noise.
 
+Each drive is read as ``python -m jaxfuse.evaluate --drive`` reads it (at the model's R).
 Whole-drive RMSE against the truth, every 100 Hz step, of the learned filter
 (``--checkpoint``, default the shipped model) and the tuned EKF (``--ekf_params``, default
 the main job's), overall and while stopped.
@@ -32,7 +33,8 @@ import jax
 import numpy as np
 from absl import flags
 
-from jaxfuse import cli, evaluate, io, metrics, pretrained, schema, training
+from configs import default
+from jaxfuse import cli, evaluate, metrics, pretrained, schema, training
 from jaxfuse.baselines import ekf, run_method
 
 _DRIVES = flags.DEFINE_integer("drives", 9, "how many drives")
@@ -213,7 +215,7 @@ def main(argv):
         write_city_drive(folder, rng, _MINUTES.value * 60.0, _GNSS_HZ.value)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", schema.InputWarning)  # the derived channels
-            drive = io.read_drive(folder)
+            drive = evaluate.read_drive_at_model_rate(default.get_config(), folder)
         results[folder.name] = rows = drive_errors(methods, drive)
         cells = [f"{r['position']:.3f} / {r['speed']:.3f} / {r['heading']:.4f} "
                  f"({r['heading_stopped']:.4f})" for r in rows.values()]

@@ -27,9 +27,11 @@ whole drive (split ``comma2k19`` or ``drive``) and cut into 20 s windows each in
 from the truth (``comma2k19_20s`` / ``drive_20s``). Each fix carries its latency
 (``gnss.latency``: from the log's meta, or estimated by the reader), which the learned
 filter and the tuned EKF compensate. The simulator-trained model runs as it is, without
-fine-tuning. With ``--logs`` (log folders, comma2k19 segments or folders of them, as
-``train.py --logs`` takes) every drive is cut into 20 s windows, evaluated together as
-split ``logs``.
+fine-tuning. A ``--drive`` whose GNSS rate is not the model's is brought to the model's R
+first, exactly or not at all (:func:`jaxfuse.io.segments.conform`: every k-th fix of a
+faster receiver; a slower one's fixes with empty cycles between). With ``--logs`` (log
+folders, comma2k19 segments or folders of them, as ``train.py --logs`` takes) every
+drive is cut into 20 s windows, evaluated together as split ``logs``.
 
 On the simulator's test split, which mixes receiver profiles, ``table.md`` and
 ``metrics.json`` (``test_by_receiver``) also break the errors down by profile; the profile
@@ -310,6 +312,16 @@ def _workdir_of(checkpoint: Path) -> Path:
     return checkpoint.parent if checkpoint.name in ("best", "checkpoints") else checkpoint
 
 
+def read_drive_at_model_rate(config, path) -> schema.Drive:
+    """An open-format log (:func:`jaxfuse.io.read_drive`) brought to the model's R as
+    training on logs reads it (:func:`jaxfuse.io.segments.conform`): a 10 Hz receiver's
+    every other fix, a 1 Hz one's fixes with four empty cycles between."""
+    from jaxfuse import io, training_data
+    from jaxfuse.io import segments
+
+    return segments.conform(io.read_drive(path), str(path), *training_data.rates(config))
+
+
 _COMMA2K19 = flags.DEFINE_string("comma2k19", None, "a comma2k19 segment folder to evaluate on")
 _DRIVE = flags.DEFINE_string("drive", None, "a log folder in the open format to evaluate on")
 cli.uses(cli.CONFIG, cli.CHECKPOINT, cli.OUT, cli.EKF_PARAMS, cli.AGROBOT, cli.LOGS)
@@ -351,7 +363,7 @@ def main(argv):
             drive, name = io.read_comma2k19_segment(_COMMA2K19.value, gnss_rate=5.0).drive, (
                 "comma2k19")
         else:
-            drive, name = io.read_drive(_DRIVE.value), "drive"
+            drive, name = read_drive_at_model_rate(config, _DRIVE.value), "drive"
         evaluate_real_drive(config, model, params, drive, name, out, ekf_path, agrobot_dir)
         return
     evaluate_and_report(config, model, params, out, workdir / "data_cache", ekf_path,

@@ -512,6 +512,40 @@ def decimate_gnss(drive: Drive, factor: int) -> Drive:
     return drive._replace(gnss=gnss, environment=drive.environment[..., keep])
 
 
+def expand_epochs(drive: Drive, factor: int) -> Drive:
+    """Split every cycle into ``factor`` cycles, so the update rate rises by ``factor``
+    and R falls by it: each fix ends the last of its cycles, the others carry no message,
+    as the simulator writes its 1 Hz phone at 5 Hz. Exact: the frames are unchanged.
+
+    Empty epochs have NaN z, std, satellites and DOP, solution type NONE (UNKNOWN where
+    the fix reports none), the fix's latency and environment.
+    """
+    r = predictions_per_update(drive)
+    if factor < 1 or r % factor:
+        raise ValueError(f"factor: expected a divisor of R = {r}, got {factor}")
+    g = drive.gnss
+
+    def spread(a, empty):
+        a = np.asarray(a)
+        epoch_axis = g.available.ndim - 1
+        out = np.repeat(np.expand_dims(a, epoch_axis + 1), factor, axis=epoch_axis + 1)
+        if empty is not None:
+            out[(slice(None),) * (epoch_axis + 1) + (slice(0, factor - 1),)] = empty
+        return out.reshape(*a.shape[:epoch_axis], a.shape[epoch_axis] * factor,
+                           *a.shape[epoch_axis + 1:])
+
+    solution = np.asarray(g.solution_type)
+    no_message = np.where(solution == SolutionType.UNKNOWN, SolutionType.UNKNOWN,
+                          SolutionType.NONE).astype(solution.dtype)
+    gnss = GnssEpochs(
+        z=spread(g.z, np.nan), std=spread(g.std, np.nan),
+        num_satellites=spread(g.num_satellites, np.nan), dop=spread(g.dop, np.nan),
+        solution_type=np.where(spread(np.ones_like(solution, bool), False),
+                               spread(solution, None), spread(no_message, None)),
+        available=spread(g.available, False), latency=spread(g.latency, None))
+    return drive._replace(gnss=gnss, environment=spread(drive.environment, None))
+
+
 def control_from_frames(frames: SensorFrames) -> chex.Array:
     """The control u = [v, a, omega], ``[..., T, 3]``: chassis speed, chassis forward
     acceleration, IMU yaw rate."""

@@ -97,7 +97,8 @@ class TrainingData(NamedTuple):
     summary: dict | None = None
 
 
-def _rates(config: ml_collections.ConfigDict) -> tuple[float, int]:
+def rates(config: ml_collections.ConfigDict) -> tuple[float, int]:
+    """The model's prediction rate (Hz) and R: what every drive is brought to."""
     from jaxfuse.sim import datasets  # R and window layout: the simulator's, by definition
 
     return float(config.data.imu_rate_hz), datasets.steps_per_epoch(config.data)
@@ -138,7 +139,7 @@ class LogDrives(NamedTuple):
 
 def read_logs(paths, cache_dir: str | Path, config: ml_collections.ConfigDict) -> LogDrives:
     """Find, read (once) and cache the drives under ``paths`` at the model's rates."""
-    rate_hz, r = _rates(config)
+    rate_hz, r = rates(config)
     sources = log_segments.find_drives(list(paths))
     drives, keys = [], []
     for source in sources:
@@ -164,7 +165,7 @@ def from_logs(config: ml_collections.ConfigDict, cache_dir: str | Path) -> Train
         raise ValueError(f"config.logs.sim_share: expected a share in [0, 1) with logs "
                          f"(1 would be the simulator alone: give no logs), got {share}")
     logs = read_logs(lc.train, cache_dir, config)
-    r = _rates(config)[1]
+    r = rates(config)[1]
     split = log_segments.split_by_drive([d.truth.shape[0] for d in logs.drives],
                                         lc.validation_fraction, config.seed)
     stages, counts, dropped = [], {}, 0
@@ -218,7 +219,7 @@ def from_logs(config: ml_collections.ConfigDict, cache_dir: str | Path) -> Train
 def _validation(config, logs: LogDrives, split) -> tuple[schema.Drive, int]:
     """Non-overlapping long windows of the validation drives (short ones where no long
     one fits), at most ``config.train.validation_segments`` spread over them."""
-    r = _rates(config)[1]
+    r = rates(config)[1]
     for split_name in ("train_long", "train_short"):
         window = _window(config, split_name)
         windows = log_segments.window_starts(logs.drives, window, window, split.validation)

@@ -78,13 +78,24 @@ def test_a_validation_window_never_shares_a_drive_or_steps_with_training():
     assert (train.start + 1000).max() <= validation.start.min()
 
 
-def test_a_log_at_another_gnss_rate_is_decimated_exactly_or_refused():
+def test_a_log_at_another_gnss_rate_is_resampled_exactly_or_refused():
     from conftest import synthetic_drive
 
     ten_hz = synthetic_drive(40, r=10)
     conformed = seg.conform(ten_hz, "ten_hz", RATE_HZ, R)
     assert schema.predictions_per_update(conformed) == R
     np.testing.assert_array_equal(conformed.gnss.z, np.asarray(ten_hz.gnss.z)[1::2])
+    one_hz = synthetic_drive(8, r=100)
+    conformed = seg.conform(one_hz, "one_hz", RATE_HZ, R)
+    assert schema.predictions_per_update(conformed) == R
+    np.testing.assert_array_equal(conformed.frames.imu, one_hz.frames.imu)
+    np.testing.assert_array_equal(conformed.gnss.available[4::5], one_hz.gnss.available)
+    assert not conformed.gnss.available.reshape(8, 5)[:, :4].any()
+    for name in ("z", "std", "latency", "solution_type"):
+        np.testing.assert_array_equal(getattr(conformed.gnss, name)[4::5],
+                                      getattr(one_hz.gnss, name))
+    assert np.isnan(conformed.gnss.z.reshape(8, 5, 4)[:, :4]).all()
+    np.testing.assert_array_equal(schema.decimate_gnss(conformed, 5).gnss.z, one_hz.gnss.z)
     with pytest.raises(ValueError, match="R = 20"):
         seg.conform(synthetic_drive(20, r=30), "slow", RATE_HZ, R)
 

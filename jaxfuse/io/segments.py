@@ -161,6 +161,9 @@ def conform(drive: schema.Drive, name: str, rate_hz: float,
 
     A GNSS rate that is a whole multiple of the model's (R a divisor of the model's R) is
     brought down exactly by keeping every k-th epoch (:func:`jaxfuse.schema.decimate_gnss`);
+    one that is a whole fraction of it (a 1 Hz receiver for a 5 Hz model) is brought onto
+    the model's R exactly, each fix in its own cycle and the cycles between with no
+    message (:func:`jaxfuse.schema.expand_epochs`, as the simulator writes its 1 Hz phone);
     any other rate, and another prediction rate, is refused.
 
     Raises:
@@ -175,13 +178,15 @@ def conform(drive: schema.Drive, name: str, rate_hz: float,
     r = schema.predictions_per_update(drive)
     if r == predictions_per_update:
         return drive
+    if r % predictions_per_update == 0:
+        return schema.expand_epochs(drive, r // predictions_per_update)
     if predictions_per_update % r:
         model_hz = rate_hz / predictions_per_update
         raise ValueError(
             f"{name}: GNSS every {r} prediction steps ({rate_hz / r:.4g} Hz); the model "
             f"updates every R = {predictions_per_update} steps ({model_hz:.4g} Hz), and only "
-            f"a rate that is a whole multiple of that is resampled (exactly, by keeping "
-            f"every k-th fix)")
+            f"a rate that is a whole multiple or a whole fraction of that is resampled "
+            f"(exactly: every k-th fix kept, or k - 1 cycles with no message between fixes)")
     factor = predictions_per_update // r
     return schema.decimate_gnss(schema.trim_epochs(drive, factor), factor)
 
