@@ -44,6 +44,28 @@ def test_per_receiver_table_marks_the_held_out_profile():
     assert "| GNSS | 1.000 / 0.100 / 0.100 | 2.000 / 0.100 / — |" in table
 
 
+@pytest.mark.parametrize("r, factor", [(10, 2), (100, 5)])
+def test_a_drive_is_read_at_the_models_rate(tmp_path, r, factor):
+    """A 10 Hz log comes out with every other fix, a 1 Hz log with four empty cycles
+    between its fixes: R = 20 either way, the frames as written."""
+    from configs import tiny
+    from conftest import synthetic_drive
+    from jaxfuse import io, schema
+
+    drive = synthetic_drive(num_cycles=10 if r == 10 else 4, r=r, seed=3)
+    folder = io.write_drive(drive, tmp_path / "log")
+    read = evaluate.read_drive_at_model_rate(tiny.get_config(), folder)
+    assert schema.predictions_per_update(read) == 20
+    np.testing.assert_allclose(read.frames.imu, drive.frames.imu, rtol=1e-6)
+    gnss_z = np.asarray(read.gnss.z)
+    if r < 20:
+        np.testing.assert_allclose(gnss_z, np.asarray(drive.gnss.z)[factor - 1::factor],
+                                   rtol=1e-6)
+    else:
+        np.testing.assert_allclose(gnss_z[factor - 1::factor], drive.gnss.z, rtol=1e-6)
+        assert not np.asarray(read.gnss.available).reshape(-1, factor)[:, :-1].any()
+
+
 def test_main_job_trains_evaluates_and_writes_the_report(main_job):
     workdir, stdout = main_job
     report = workdir / "report"
