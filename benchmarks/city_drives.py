@@ -37,10 +37,9 @@ from configs import default
 from jaxfuse import cli, evaluate, metrics, pretrained, schema, training
 from jaxfuse.baselines import ekf, run_method
 
-_DRIVES = flags.DEFINE_integer("drives", 9, "how many drives")
 _MINUTES = flags.DEFINE_float("minutes", 6.0, "length of each drive, min")
 _GNSS_HZ = flags.DEFINE_float("gnss_hz", 5.0, "the receiver's rate, Hz")
-cli.uses(cli.CHECKPOINT, cli.EKF_PARAMS, cli.OUT, cli.JSON, cli.SEED)
+cli.uses(cli.CHECKPOINT, cli.EKF_PARAMS, cli.OUT, cli.JSON, cli.SEED, cli.DRIVES)
 
 DT = 0.001  # s, the generator's integration step
 LATENCY_S = 0.06
@@ -210,7 +209,7 @@ def main(argv):
     out = Path(cli.value_or(cli.OUT, scratch.name))
     results = {}
     print("| drive | ours position / speed / heading (stopped) | tuned EKF |\n|---|---|---|")
-    for d in range(_DRIVES.value):
+    for d in range(cli.value_or(cli.DRIVES, 9)):
         folder = out / f"city_{d:03d}"
         write_city_drive(folder, rng, _MINUTES.value * 60.0, _GNSS_HZ.value)
         with warnings.catch_warnings():

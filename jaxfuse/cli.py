@@ -51,6 +51,7 @@ SPLIT = flags.DEFINE_enum("split", None, SPLITS, "a simulated split")
 SEGMENTS = flags.DEFINE_integer(
     "segments", None, "how many segments (default: the command's own; see its doc)")
 SEED = flags.DEFINE_integer("seed", None, "random seed (default: config.seed)")
+DRIVES = flags.DEFINE_integer("drives", None, "how many drives to write (default: the command's)")
 STEPS = flags.DEFINE_integer("steps", None, "optimiser steps (default: the config's)")
 BATCH_SIZE = flags.DEFINE_integer("batch_size", None, "rows per step (default: the command's)")
 LEARNING_RATE = flags.DEFINE_float(

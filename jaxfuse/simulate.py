@@ -39,10 +39,9 @@ _PLOT = flags.DEFINE_string("plot", None, "write a PNG of one drive here")
 _WRITE_LOGS = flags.DEFINE_string("write_logs", None, "write simulated drives as open-format "
                                   "logs into this folder instead of a split")
 _RECEIVER = flags.DEFINE_string("receiver", None, "the receiver profile of --write_logs")
-_DRIVES = flags.DEFINE_integer("drives", 10, "how many drives --write_logs writes")
 _DURATION_S = flags.DEFINE_float("duration_s", 600.0, "length of each drive --write_logs "
                                  "writes, s")
-cli.uses(cli.CONFIG, cli.SPLIT, cli.OUT, cli.SEED)
+cli.uses(cli.CONFIG, cli.SPLIT, cli.OUT, cli.SEED, cli.DRIVES)
 
 _CHUNK = 256  # segments generated at once when not caching
 
@@ -108,7 +107,7 @@ def main(argv):
     cfg = config.data if "data" in config else config
     if _WRITE_LOGS.value:
         cli.require(_RECEIVER)
-        logs_cfg = datasets.drives_config(cfg, _RECEIVER.value, _DRIVES.value,
+        logs_cfg = datasets.drives_config(cfg, _RECEIVER.value, cli.value_or(cli.DRIVES, 10),
                                           _DURATION_S.value, cli.value_or(cli.SEED, cfg.seed + 1))
         folders = datasets.write_logs(logs_cfg, _WRITE_LOGS.value)
         print(f"wrote {len(folders)} drives of {_RECEIVER.value} into {_WRITE_LOGS.value}")
