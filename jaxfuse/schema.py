@@ -524,13 +524,16 @@ def expand_epochs(drive: Drive, factor: int) -> Drive:
     if factor < 1 or r % factor:
         raise ValueError(f"factor: expected a divisor of R = {r}, got {factor}")
     g = drive.gnss
+    epoch_axis = g.available.ndim - 1
 
-    def spread(a, empty):
+    def spread(a, empty=None):
+        """Each epoch of ``a`` repeated ``factor`` times, the first ``factor - 1`` copies
+        replaced by ``empty`` (a value, or an array shaped like ``a``) where given."""
         a = np.asarray(a)
-        epoch_axis = g.available.ndim - 1
         out = np.repeat(np.expand_dims(a, epoch_axis + 1), factor, axis=epoch_axis + 1)
         if empty is not None:
-            out[(slice(None),) * (epoch_axis + 1) + (slice(0, factor - 1),)] = empty
+            out[(slice(None),) * (epoch_axis + 1) + (slice(0, factor - 1),)] = (
+                np.expand_dims(empty, epoch_axis + 1) if np.ndim(empty) else empty)
         return out.reshape(*a.shape[:epoch_axis], a.shape[epoch_axis] * factor,
                            *a.shape[epoch_axis + 1:])
 
@@ -540,10 +543,9 @@ def expand_epochs(drive: Drive, factor: int) -> Drive:
     gnss = GnssEpochs(
         z=spread(g.z, np.nan), std=spread(g.std, np.nan),
         num_satellites=spread(g.num_satellites, np.nan), dop=spread(g.dop, np.nan),
-        solution_type=np.where(spread(np.ones_like(solution, bool), False),
-                               spread(solution, None), spread(no_message, None)),
-        available=spread(g.available, False), latency=spread(g.latency, None))
-    return drive._replace(gnss=gnss, environment=spread(drive.environment, None))
+        solution_type=spread(solution, no_message), available=spread(g.available, False),
+        latency=spread(g.latency))
+    return drive._replace(gnss=gnss, environment=spread(drive.environment))
 
 
 def control_from_frames(frames: SensorFrames) -> chex.Array:

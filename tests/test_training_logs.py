@@ -95,6 +95,7 @@ def test_a_log_at_another_gnss_rate_is_resampled_exactly_or_refused():
         np.testing.assert_array_equal(getattr(conformed.gnss, name)[4::5],
                                       getattr(one_hz.gnss, name))
     assert np.isnan(conformed.gnss.z.reshape(8, 5, 4)[:, :4]).all()
+    assert (conformed.gnss.solution_type.reshape(8, 5)[:, :4] == schema.SolutionType.NONE).all()
     np.testing.assert_array_equal(schema.decimate_gnss(conformed, 5).gnss.z, one_hz.gnss.z)
     with pytest.raises(ValueError, match="R = 20"):
         seg.conform(synthetic_drive(20, r=30), "slow", RATE_HZ, R)
