@@ -13,7 +13,9 @@ percentiles over repetitions. Model widths default to the paper's (``configs/pap
 inputs are ``common.synthetic_cycles`` (fixes 80 ms old, interpolated by the filters that
 compensate latency).
 Methods: the learned filter, both EKFs and Agrobot, each behind the baselines' ``Method``
-interface (untrained weights: the timing does not depend on them).
+interface (untrained weights: the timing does not depend on them). ``ours_bf16`` is the
+learned filter with the matmuls that read the inputs alone in bfloat16
+(``model.feature_dtype``, ``nets.matmul_dtype``); the recurrence stays float32.
 
 ``ours_exported`` rows time the same learned filter (the same weights) exported with
 :mod:`jaxfuse.export` and run by :mod:`jaxfuse.deploy`, in this process beside the ``ours``
@@ -58,7 +60,7 @@ from jaxfuse import filter as jf
 from jaxfuse.baselines import agrobot, ekf
 
 TORCH_AVAILABLE = common.torch_available()
-METHODS = ("ours", "ours_exported", "ekf_paper", "ekf_tuned", "agrobot")
+METHODS = ("ours", "ours_bf16", "ours_exported", "ekf_paper", "ekf_tuned", "agrobot")
 
 _METHODS = flags.DEFINE_list("latency_methods", list(METHODS),
                              f"which methods to time, of {', '.join(METHODS)} (torch_ours "
@@ -231,8 +233,10 @@ def torch_section(model_config, rates, num_cycles: int, repeats: int, threads: i
 def methods(model_config) -> dict:
     """Every method behind the baselines' interface; untrained weights (same timing)."""
     model = nets.make_model(model_config)
+    params = jf.init_params(model, jax.random.key(0))
     return {
-        "ours": evaluate.learned_method(model, jf.init_params(model, jax.random.key(0))),
+        "ours": evaluate.learned_method(model, params),
+        "ours_bf16": evaluate.learned_method(model.clone(feature_dtype="bfloat16"), params),
         "ekf_paper": ekf.paper_method(),
         "ekf_tuned": ekf.tuned_method(ekf.tuned_initial_params()),
         "agrobot": agrobot.method(agrobot.init_params(jax.random.key(0))),

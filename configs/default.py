@@ -33,6 +33,11 @@ def get_model_config() -> ml_collections.ConfigDict:
     # than with ReLU for both seeds tried (README, "Where the learned filter loses, and
     # where it wins"). configs/ablation.py uses 0.01.
     m.fusion_encoder_negative_slope = 0.0
+    # Operand dtype of the matmuls that read the inputs alone (MotionNet, MeasurementNet's
+    # dense layers, FusionNet's window block): "bfloat16" runs them on the bf16 matrix units
+    # of recent CPUs and GPUs, sums and the recurrence staying float32. How a trained
+    # model runs, not what it learns: evaluate and export take --feature_dtype.
+    m.feature_dtype = "float32"
     # c of eq:inno: the innovation at which tanh starts to saturate (m, m, m/s, rad).
     m.innovation_scale = (5.0, 5.0, 1.0, 0.2)
     # sigmoid(-1) = 0.27: the untrained filter trusts GNSS a little, like a cautious EKF.

@@ -65,6 +65,10 @@ LOGS = flags.DEFINE_list(
 REPEATS = flags.DEFINE_integer(
     "repeats", None, "timed repetitions (default: the command's own)")
 QUICK = flags.DEFINE_bool("quick", False, "fewer repetitions and sizes")
+FEATURE_DTYPE = flags.DEFINE_enum(
+    "feature_dtype", None, ("float32", "bfloat16"),
+    "run the matmuls that read the inputs alone in this operand dtype (default: the "
+    "model's; see configs/default.py model.feature_dtype)")
 TORCH_THREADS = flags.DEFINE_integer(
     "torch_threads", None, "torch's intra-op threads (default: one per core)")
 

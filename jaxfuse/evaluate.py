@@ -324,7 +324,8 @@ def read_drive_at_model_rate(config, path) -> schema.Drive:
 
 _COMMA2K19 = flags.DEFINE_string("comma2k19", None, "a comma2k19 segment folder to evaluate on")
 _DRIVE = flags.DEFINE_string("drive", None, "a log folder in the open format to evaluate on")
-cli.uses(cli.CONFIG, cli.CHECKPOINT, cli.OUT, cli.EKF_PARAMS, cli.AGROBOT, cli.LOGS)
+cli.uses(cli.CONFIG, cli.CHECKPOINT, cli.OUT, cli.EKF_PARAMS, cli.AGROBOT, cli.LOGS,
+         cli.FEATURE_DTYPE)
 
 
 def main(argv):
@@ -340,6 +341,7 @@ def main(argv):
     workdir = _workdir_of(checkpoint)
     # The model comes from the checkpoint; an explicit --config must agree with it.
     model, params = training.restore_params(checkpoint, cli.CONFIG.value, set_aside=False)
+    model = model.clone(feature_dtype=cli.value_or(cli.FEATURE_DTYPE, model.feature_dtype))
     baselines_dir = workdir / "baselines"
     ekf_path = Path(cli.value_or(cli.EKF_PARAMS, baselines_dir / EKF_FILE))
     agrobot_dir = Path(cli.value_or(cli.AGROBOT, baselines_dir / AGROBOT_DIR))

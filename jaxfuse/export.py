@@ -2,7 +2,7 @@
 model code (``jax.export``), read back by :mod:`jaxfuse.deploy`.
 
     python -m jaxfuse.export --checkpoint WORKDIR/best --out DIR [--export_r 20]
-    python -m jaxfuse.export --pretrained default --out DIR
+    python -m jaxfuse.export --pretrained default --out DIR [--feature_dtype bfloat16]
 
 ``DIR`` receives ``step.jaxexport`` (one cycle: R predictions and one update),
 ``scan.jaxexport`` (``--export_scan_cycles`` cycles in one call) and ``filter.json``,
@@ -28,6 +28,8 @@ The functions are the in-process ones (:func:`jaxfuse.filter.cycle` and
 filter's (``tests/test_export.py``). Shapes are fixed per export (R, and N for the scan):
 an export for R = 20 refuses R = 40 with a message naming the field; export again for
 another rate. ``--export_platforms cpu,cuda`` writes one artifact that runs on either.
+``--feature_dtype bfloat16`` exports the model with the matmuls that read the inputs alone
+in bfloat16 (``nets.matmul_dtype``; ``filter.json``'s model config says so).
 """
 
 from __future__ import annotations
@@ -61,7 +63,7 @@ _SCAN_CYCLES = flags.DEFINE_integer(
     "export_scan_cycles", 100, "cycles per call of the exported scan (its fixed N)")
 _PLATFORMS = flags.DEFINE_list(
     "export_platforms", ["cpu"], "platforms the artifacts run on (cpu, cuda, rocm, tpu)")
-cli.uses(cli.CHECKPOINT, cli.OUT)
+cli.uses(cli.CHECKPOINT, cli.OUT, cli.FEATURE_DTYPE)
 
 # Units of the frame channels, by schema name.
 _IMU_UNITS = {"ax": "m/s^2", "ay": "m/s^2", "az": "m/s^2",
@@ -321,6 +323,10 @@ def main(argv):
     if (cli.CHECKPOINT.value is None) == (_PRETRAINED.value is None):
         raise app.UsageError("--checkpoint or --pretrained: give exactly one")
     model, params, config, source = load_weights(cli.CHECKPOINT.value, _PRETRAINED.value)
+    if cli.FEATURE_DTYPE.value is not None:
+        model = model.clone(feature_dtype=cli.FEATURE_DTYPE.value)
+        config = ml_collections.ConfigDict(config.to_dict()
+                                           | {"feature_dtype": model.feature_dtype})
     out = export(model, params, config, cli.OUT.value, _R.value, _SCAN_CYCLES.value,
                  tuple(_PLATFORMS.value), source)
     spec = json.loads((out / SPEC_FILE).read_text())

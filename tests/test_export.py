@@ -195,19 +195,23 @@ def test_deploy_runs_in_a_process_where_flax_does_not_import(exported_dir, expor
     assert result.stdout.startswith("ok")
 
 
-def test_export_command_on_the_shipped_weights(tmp_path):
+@pytest.mark.parametrize("feature_dtype", [None, "bfloat16"])
+def test_export_command_on_the_shipped_weights(tmp_path, feature_dtype):
     from jaxfuse.export import main
 
     flags.FLAGS.unparse_flags()
     try:
         flags.FLAGS(["prog", "--pretrained=default", f"--out={tmp_path}",
-                     "--export_scan_cycles=2"])
+                     "--export_scan_cycles=2"]
+                    + ([f"--feature_dtype={feature_dtype}"] if feature_dtype else []))
         main([])
     finally:
         flags.FLAGS.unparse_flags()
     f = deploy.load(tmp_path, functions=("step",))
     assert f.spec["source"] == {"pretrained": "default"}
     model, params = pretrained.load()
+    model = model.clone(feature_dtype=feature_dtype or "float32")
+    assert f.spec["model_config"]["feature_dtype"] == model.feature_dtype
     drive = synthetic_drive(num_cycles=3, seed=1)
     cycles = schema.drive_cycles(drive)
     frames, gnss = (np.asarray(a) for a in export.pack_cycles(cycles))

@@ -161,6 +161,26 @@ def test_saved_model_configs_get_the_fields_added_since_at_their_old_values():
     assert nets.with_added_fields(new.to_dict()).fusion_encoder_negative_slope == 0.01
 
 
+def test_an_unknown_feature_dtype_is_refused_by_name():
+    with pytest.raises(ValueError, match=r"feature_dtype.*float16"):
+        nets.matmul_dtype("float16")
+
+
+def test_bfloat16_features_round_only_the_input_only_matmuls(model, params, drive):
+    """Same parameters; MotionNet's corrections move, the recurrence is float32."""
+    bf16 = model.clone(feature_dtype="bfloat16")
+    shapes = jax.tree.map(jnp.shape, jf.init_params(bf16, jax.random.key(0)))
+    assert shapes == jax.tree.map(jnp.shape, params)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    cycles = jax.tree.map(jnp.asarray, schema.drive_cycles(drive))
+    features = {dtype: jf.input_features(model.clone(feature_dtype=dtype), params, carry, cycles)
+                for dtype in ("float32", "bfloat16")}
+    for name in ("delta_u", "projected_windows", "measurement_encoding"):
+        a, b = (np.asarray(getattr(features[d], name)) for d in ("float32", "bfloat16"))
+        assert b.dtype == np.float32
+        assert 0.0 < np.abs(a - b).max() < 0.02 * np.abs(a).max() + 1e-6, name
+
+
 def test_widths_come_from_the_config():
     config = default.get_model_config()
     config.motion_hidden = (8, 8, 8, 8, 5, 8, 8)

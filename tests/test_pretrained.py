@@ -110,3 +110,16 @@ def test_weights_of_another_layout_are_refused_by_name(tmp_path, shipped):
     folder = pretrained.export(default.get_model_config(), fewer, tmp_path / "old")
     with pytest.raises(ValueError, match=r"step_block.*expects"):
         pretrained.load(folder)
+
+
+def test_bfloat16_features_move_the_shipped_model_by_centimetres(shipped):
+    """The same weights with the input-only matmuls in bfloat16 (``feature_dtype``): the
+    estimate differs from float32's, but by centimetres over a drive of metre-level fixes."""
+    model, params, _ = shipped
+    drive = synthetic_drive(NUM_CYCLES, seed=10)
+    reference, _ = _positions(shipped, drive)
+    bf16 = model.clone(feature_dtype="bfloat16")
+    run_bf16 = jax.jit(lambda p, carry, cycles: jf.run(bf16, p, carry, cycles))
+    rounded, _ = _positions((bf16, params, run_bf16), drive)
+    shift = np.hypot(*(rounded - reference).reshape(-1, 2).T)
+    assert 0.0 < shift.max() < 0.05, shift.max()
