@@ -141,6 +141,13 @@ def get_augment_config() -> ml_collections.ConfigDict:
     # the 0.3 m/s drift above.
     a.exact_start_prob = 0.25
     a.perturbed_start_age_s = 7.0
+    # Half the segments' filters start with a converged gyro bias estimate (the segment's
+    # own bias, 0.03 deg/s off), as a filter that has run for minutes and stood at lights
+    # has; the rest with none, as after power-up. Trained only on the cold 20 s starts,
+    # where a 0.25 deg/s bias drifts 5 deg, the gains took half of every course over
+    # ground, also on drives whose estimate had long converged (city drives, README).
+    a.warm_bias_prob = 0.5
+    a.warm_bias_residual = 0.0005  # rad/s
     return a
 
 

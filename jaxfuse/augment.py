@@ -195,10 +195,32 @@ class Starts(NamedTuple):
     Attributes:
       state: ``[B, 4]`` the initial state estimates (m, m, m/s, rad).
       unaided_s: ``[B]`` how long each has been dead-reckoned (s; 0: just measured).
+      yaw_rate_bias: ``[B]`` the gyro bias estimate it starts with (rad/s; 0: none yet).
     """
 
     state: chex.Array
     unaided_s: chex.Array
+    yaw_rate_bias: chex.Array
+
+
+def segment_gyro_bias(drive: schema.Drive) -> chex.Array:
+    """``[...]`` rad/s: each segment's mean yaw-rate reading minus the true yaw rate, the
+    constant a converged bias estimate holds (turn-on bias, and what scale and mounting
+    add on this segment's turns)."""
+    psi = jnp.concatenate([drive.initial_state[..., None, 3], drive.truth[..., 3]], axis=-1)
+    true_rate = physics.wrap_angle(jnp.diff(psi, axis=-1)) / drive.frames.dt
+    return jnp.mean(drive.frames.imu[..., schema.IMU_GZ] - true_rate, axis=-1)
+
+
+def warm_gyro_biases(drive: schema.Drive, key: chex.PRNGKey, prob: float,
+                     residual_std: float) -> chex.Array:
+    """``[B]`` starting bias estimates: with probability ``prob`` a segment's filter has run
+    long enough for its estimate to converge (:func:`segment_gyro_bias` plus a normal
+    residual of ``residual_std`` rad/s), otherwise it starts with none (0)."""
+    warm_key, residual_key = jax.random.split(key)
+    bias = segment_gyro_bias(drive)
+    residual = residual_std * jax.random.normal(residual_key, bias.shape)
+    return jnp.where(jax.random.uniform(warm_key, bias.shape) < prob, bias + residual, 0.0)
 
 
 def perturbed_starts(initial_state: chex.Array, key: chex.PRNGKey,
@@ -234,7 +256,7 @@ def perturbed_starts(initial_state: chex.Array, key: chex.PRNGKey,
     scale = jnp.where(exact[..., None], 0.0, scale)
     start = initial_state + jax.random.normal(noise_key, initial_state.shape) * scale
     start = start.at[..., 3].set(jnp.mod(start[..., 3] + jnp.pi, 2.0 * jnp.pi) - jnp.pi)
-    return Starts(start, unaided_s)
+    return Starts(start, unaided_s, jnp.zeros(batch))
 
 
 def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
@@ -244,7 +266,8 @@ def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
     Returns:
       (the batch with its receiver reports randomised, the filters' :class:`Starts`).
     """
-    mask_key, convention_key, outlier_key, start_key, error_key = jax.random.split(key, 5)
+    mask_key, convention_key, outlier_key, start_key, error_key, bias_key = jax.random.split(
+        key, 6)
     gnss = scale_fix_errors(batch.gnss, schema.fix_truth(batch), error_key,
                             tuple(config.error_scale))
     gnss = rescale_conventions(gnss, convention_key, tuple(config.std_scale),
@@ -256,4 +279,6 @@ def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
                               config.outage_start_prob, tuple(config.outage_start_s),
                               tuple(config.outage_error_rate), config.exact_start_prob,
                               config.perturbed_start_age_s)
+    starts = starts._replace(yaw_rate_bias=warm_gyro_biases(
+        batch, bias_key, config.warm_bias_prob, config.warm_bias_residual))
     return batch._replace(gnss=gnss), starts

@@ -143,3 +143,18 @@ def test_exact_starts_are_at_the_truth_and_said_to_be_fresh():
     assert abs(perturbed.mean() - 0.5) < 0.02
     np.testing.assert_allclose(state[perturbed].std(0), [2.0, 2.0, 0.3, 0.03], rtol=0.06)
     assert age[~exact & ~perturbed].min() >= 2.0 - 1e-4
+
+
+def test_warm_starts_hold_the_segments_gyro_bias_and_cold_ones_none():
+    batch = _batch(256)
+    psi = jnp.concatenate([batch.initial_state[:, None, 3], batch.truth[..., 3]], axis=1)
+    true_rate = physics.wrap_angle(jnp.diff(psi, axis=1)) / batch.frames.dt
+    bias = jnp.linspace(-0.01, 0.01, 256)
+    imu = batch.frames.imu.at[..., schema.IMU_GZ].set(true_rate + bias[:, None])
+    biased = batch._replace(frames=batch.frames._replace(imu=imu))
+    np.testing.assert_allclose(augment.segment_gyro_bias(biased), bias, atol=1e-5)
+    warm = np.asarray(augment.warm_gyro_biases(biased, jax.random.key(3), 0.5, 0.0005))
+    cold = warm == 0.0
+    assert abs(cold.mean() - 0.5) < 0.1
+    residual = warm[~cold] - np.asarray(bias)[~cold]
+    assert 0.0003 < residual.std() < 0.0008
