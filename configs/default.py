@@ -73,7 +73,10 @@ def get_loss_config() -> ml_collections.ConfigDict:
     # nearly every Doppler speed and course is "valid" by 0.5 m/s and 0.1 rad, so a
     # stronger pull drives those gains to 1 and the filter copies the noise the EKF
     # smooths; the absolute loss sets them, and the labels still push down wild ones.
-    loss.gain_weight = (0.3, 0.3, 0.03, 0.03)
+    # None on the heading: even at 0.03 it held the heading gain at about half of every
+    # course, 2 to 8 times too much once the gyro bias is learnt (README); wild courses
+    # are the outlier features' and the recovery rule's to refuse.
+    loss.gain_weight = (0.3, 0.3, 0.03, 0.0)
     return loss
 
 
@@ -142,12 +145,13 @@ def get_augment_config() -> ml_collections.ConfigDict:
     a.exact_start_prob = 0.25
     a.perturbed_start_age_s = 7.0
     # Half the segments' filters start with a converged gyro bias estimate (the segment's
-    # own bias, 0.03 deg/s off), as a filter that has run for minutes and stood at lights
-    # has; the rest with none, as after power-up. Trained only on the cold 20 s starts,
-    # where a 0.25 deg/s bias drifts 5 deg, the gains took half of every course over
-    # ground, also on drives whose estimate had long converged (city drives, README).
+    # own bias, 0.03 deg/s off, learnt for 1 to 15 min), as a filter that has run for
+    # minutes and stood at lights has; the rest with none, as after power-on. Trained
+    # only on the cold 20 s starts, where a 0.25 deg/s bias drifts 5 deg, the gains took
+    # half of every course over ground, also where the estimate had long converged.
     a.warm_bias_prob = 0.5
     a.warm_bias_residual = 0.0005  # rad/s
+    a.warm_bias_age_s = (60.0, 900.0)
     return a
 
 

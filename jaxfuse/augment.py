@@ -196,11 +196,13 @@ class Starts(NamedTuple):
       state: ``[B, 4]`` the initial state estimates (m, m, m/s, rad).
       unaided_s: ``[B]`` how long each has been dead-reckoned (s; 0: just measured).
       yaw_rate_bias: ``[B]`` the gyro bias estimate it starts with (rad/s; 0: none yet).
+      bias_age_s: ``[B]`` how long that estimate has learnt (s; 0: none yet).
     """
 
     state: chex.Array
     unaided_s: chex.Array
     yaw_rate_bias: chex.Array
+    bias_age_s: chex.Array
 
 
 def segment_gyro_bias(drive: schema.Drive) -> chex.Array:
@@ -213,14 +215,19 @@ def segment_gyro_bias(drive: schema.Drive) -> chex.Array:
 
 
 def warm_gyro_biases(drive: schema.Drive, key: chex.PRNGKey, prob: float,
-                     residual_std: float) -> chex.Array:
-    """``[B]`` starting bias estimates: with probability ``prob`` a segment's filter has run
-    long enough for its estimate to converge (:func:`segment_gyro_bias` plus a normal
-    residual of ``residual_std`` rad/s), otherwise it starts with none (0)."""
-    warm_key, residual_key = jax.random.split(key)
+                     residual_std: float, age_s: tuple[float, float]
+                     ) -> tuple[chex.Array, chex.Array]:
+    """Starting bias estimates and their ages, ``[B]`` each: with probability ``prob`` a
+    segment's filter has run long enough for its estimate to converge
+    (:func:`segment_gyro_bias` plus a normal residual of ``residual_std`` rad/s, learnt
+    for a log-uniform ``age_s`` seconds), otherwise it starts with none (0, 0 s)."""
+    warm_key, residual_key, age_key = jax.random.split(key, 3)
     bias = segment_gyro_bias(drive)
     residual = residual_std * jax.random.normal(residual_key, bias.shape)
-    return jnp.where(jax.random.uniform(warm_key, bias.shape) < prob, bias + residual, 0.0)
+    lo, hi = jnp.log(jnp.asarray(age_s, jnp.float32))
+    age = jnp.exp(lo + (hi - lo) * jax.random.uniform(age_key, bias.shape))
+    warm = jax.random.uniform(warm_key, bias.shape) < prob
+    return jnp.where(warm, bias + residual, 0.0), jnp.where(warm, age, 0.0)
 
 
 def perturbed_starts(initial_state: chex.Array, key: chex.PRNGKey,
@@ -256,7 +263,7 @@ def perturbed_starts(initial_state: chex.Array, key: chex.PRNGKey,
     scale = jnp.where(exact[..., None], 0.0, scale)
     start = initial_state + jax.random.normal(noise_key, initial_state.shape) * scale
     start = start.at[..., 3].set(jnp.mod(start[..., 3] + jnp.pi, 2.0 * jnp.pi) - jnp.pi)
-    return Starts(start, unaided_s, jnp.zeros(batch))
+    return Starts(start, unaided_s, jnp.zeros(batch), jnp.zeros(batch))
 
 
 def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
@@ -279,6 +286,7 @@ def augment_batch(batch: schema.Drive, key: chex.PRNGKey,
                               config.outage_start_prob, tuple(config.outage_start_s),
                               tuple(config.outage_error_rate), config.exact_start_prob,
                               config.perturbed_start_age_s)
-    starts = starts._replace(yaw_rate_bias=warm_gyro_biases(
-        batch, bias_key, config.warm_bias_prob, config.warm_bias_residual))
+    bias, age = warm_gyro_biases(batch, bias_key, config.warm_bias_prob,
+                                 config.warm_bias_residual, tuple(config.warm_bias_age_s))
+    starts = starts._replace(yaw_rate_bias=bias, bias_age_s=age)
     return batch._replace(gnss=gnss), starts

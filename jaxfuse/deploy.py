@@ -97,11 +97,12 @@ class ExportedFilter:
 
     # ---- packing -------------------------------------------------------------------
     def init_carry(self, initial_state, unaided_s: float = 0.0,
-                   yaw_rate_bias: float = 0.0) -> jax.Array:
+                   yaw_rate_bias: float = 0.0, bias_age_s: float = 0.0) -> jax.Array:
         """The carry of a filter starting at ``initial_state`` ``[4]`` (x, y, v, psi),
         dead-reckoned for ``unaided_s`` seconds (0: known exactly; a start from one GNSS
         fix should say a few seconds; see ``jaxfuse.filter.init_carry``), with the gyro
-        bias estimate ``yaw_rate_bias`` (rad/s; e.g. the last drive's)."""
+        bias estimate ``yaw_rate_bias`` (rad/s; e.g. the last drive's) learnt for
+        ``bias_age_s`` seconds (the last drive's carry's)."""
         carry = np.zeros(self._carry["shape"], np.float32)
         fields = _fields(self._carry)
         offset, shape = fields["state"]
@@ -112,6 +113,11 @@ class ExportedFilter:
         elif yaw_rate_bias:
             raise ValueError("yaw_rate_bias: this export (version 1) carries no gyro bias "
                              "estimate; expected 0.0, or re-export the model")
+        if "bias_age_s" in fields:
+            carry[fields["bias_age_s"][0]] = bias_age_s
+        elif bias_age_s:
+            raise ValueError("bias_age_s: this export carries no bias age; expected 0.0, "
+                             "or re-export the model")
         return jax.device_put(carry, self.device)
 
     def unpack_carry(self, carry) -> dict[str, np.ndarray]:

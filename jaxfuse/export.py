@@ -119,7 +119,8 @@ def carry_fields(model: nets.FusionModel) -> list[dict]:
             {"name": "lost_s", "shape": [2], "unit": "s (position, heading)"},
             {"name": "lost_offset", "shape": [3], "unit": "m, m, rad"},
             {"name": "unaided_s", "shape": [], "unit": "s the position has been dead-reckoned"},
-            {"name": "yaw_rate_bias", "shape": [], "unit": "rad/s, the gyro bias estimate"}]
+            {"name": "yaw_rate_bias", "shape": [], "unit": "rad/s, the gyro bias estimate"},
+            {"name": "bias_age_s", "shape": [], "unit": "s the gyro bias estimate has learnt"}]
 
 
 def output_fields(r: int) -> list[dict]:
@@ -157,14 +158,15 @@ def pack_carry(carry: jf.FilterCarry) -> chex.Array:
     """A :class:`jaxfuse.filter.FilterCarry` as the flat array the export carries."""
     return _flatten([carry.state, carry.motion_window, *carry.measurement_lstm,
                      *carry.fusion_lstm, carry.lost_s, carry.lost_offset, carry.unaided_s,
-                     carry.yaw_rate_bias])
+                     carry.yaw_rate_bias, carry.bias_age_s])
 
 
 def unpack_carry(model: nets.FusionModel, vector: chex.Array) -> jf.FilterCarry:
     fields, _ = _with_offsets(carry_fields(model))
-    state, window, mc, mh, fc, fh, lost_s, lost_offset, unaided_s, bias = _split(vector, fields)
+    state, window, mc, mh, fc, fh, lost_s, lost_offset, unaided_s, bias, age = _split(
+        vector, fields)
     return jf.FilterCarry(state, window, (mc, mh), (fc, fh), lost_s, lost_offset, unaided_s,
-                          bias)
+                          bias, age)
 
 
 def pack_cycles(cycles: schema.Cycles) -> tuple[chex.Array, chex.Array]:

@@ -77,6 +77,7 @@ class FilterCarry(NamedTuple):
         (:func:`unaided_clock`).
       yaw_rate_bias: ``[]`` rad/s, the gyro bias estimate taken off the control's yaw
         rate (:func:`jaxfuse.physics.yaw_rate_bias_update`).
+      bias_age_s: ``[]`` seconds the bias estimate has learnt (:func:`bias_clock`).
     """
 
     state: chex.Array
@@ -87,6 +88,7 @@ class FilterCarry(NamedTuple):
     lost_offset: chex.Array
     unaided_s: chex.Array
     yaw_rate_bias: chex.Array
+    bias_age_s: chex.Array
 
 
 class FilterOutputs(NamedTuple):
@@ -133,14 +135,16 @@ def init_params(model: FusionModel, rng: chex.PRNGKey) -> chex.ArrayTree:
 
 def init_carry(model: FusionModel, initial_state: chex.Array,
                unaided_s: chex.Array | float = 0.0,
-               yaw_rate_bias: chex.Array | float = 0.0) -> FilterCarry:
+               yaw_rate_bias: chex.Array | float = 0.0,
+               bias_age_s: chex.Array | float = 0.0) -> FilterCarry:
     """The carry of a filter starting at ``initial_state`` ``[..., 4]`` (zeros elsewhere).
 
     ``unaided_s`` ``[...]``: how long that state has been dead-reckoned. 0 says the start
     is known exactly (training starts a quarter of its segments so, at the truth); a start
     from one GNSS fix is metres off and should pass a few seconds (training pairs 7 s with
     a 2 m error); one known to be stale passes its age. ``yaw_rate_bias`` ``[...]``
-    (rad/s): the gyro bias estimate to start from, e.g. the last drive's final carry's."""
+    (rad/s): the gyro bias estimate to start from, e.g. the last drive's final carry's,
+    and ``bias_age_s`` how long it has learnt (its ``bias_age_s``; 0: the bias is unknown)."""
     batch = initial_state.shape[:-1]
     return FilterCarry(
         state=jnp.asarray(initial_state, jnp.float32),
@@ -151,6 +155,7 @@ def init_carry(model: FusionModel, initial_state: chex.Array,
         lost_offset=jnp.zeros((*batch, 3)),
         unaided_s=jnp.broadcast_to(jnp.asarray(unaided_s, jnp.float32), batch),
         yaw_rate_bias=jnp.broadcast_to(jnp.asarray(yaw_rate_bias, jnp.float32), batch),
+        bias_age_s=jnp.broadcast_to(jnp.asarray(bias_age_s, jnp.float32), batch),
     )
 
 
@@ -177,6 +182,15 @@ def unaided_clock(unaided_s: chex.Array, position_gain: chex.Array) -> chex.Arra
 # epochs), for the position (m) and the heading (rad).
 RECOVERY_S = 5.0
 RECOVERY_POSITION = (20.0, 5.0)
+def bias_clock(bias_age_s: chex.Array, cycle_s: chex.Array, heading_measured: chex.Array,
+               speed: chex.Array) -> chex.Array:
+    """How long the gyro bias estimate has learnt, after one cycle (s): it grows by the
+    cycle's seconds where the estimate got evidence, a heading measurement or a standstill
+    (:func:`jaxfuse.physics.yaw_rate_bias_update`); ``speed`` ``[R]`` the chassis'."""
+    informative = heading_measured | physics.at_standstill(speed)
+    return bias_age_s + jnp.where(informative, cycle_s, 0.0)
+
+
 RECOVERY_HEADING = (0.3, 0.1)
 _REFUSED_GAIN = 0.5  # a gain below this applies less than half of the innovation
 
@@ -297,7 +311,7 @@ def _update(
     c = jnp.asarray(model.innovation_scale, jnp.float32)
     cycle_s = jnp.sum(frames.dt)
     unaided_s = carry.unaided_s + cycle_s
-    innovation = nets.innovation_features(r, c, unaided_s, u[-1, 0])
+    innovation = nets.innovation_features(r, c, unaided_s, u[-1, 0], carry.bias_age_s)
 
     meas_lstm, feature, logits = model.apply(
         params, carry.measurement_lstm, features.measurement_encoding, method="measure"
@@ -342,6 +356,7 @@ def _update(
         yaw_rate_bias=physics.yaw_rate_bias_update(
             carry.yaw_rate_bias, jax.lax.stop_gradient(jnp.where(reset_psi, 0.0, gain[3] * r[3])),
             u[:, 2], u[:, 0], frames.dt),
+        bias_age_s=bias_clock(carry.bias_age_s, cycle_s, from_gnss[3], u[:, 0]),
     )
     measurement = jnp.where(observed, z, jnp.nan)
     return next_carry, FilterOutputs(predicted, x_upd, logits, gain, measurement)

@@ -426,14 +426,14 @@ class FusionModel(nn.Module):
         return zeros, zeros
 
 
-INNOVATION_FEATURES = 2 * schema.STATE_DIM + 2
+INNOVATION_FEATURES = 2 * schema.STATE_DIM + 3
 
 
 def innovation_features(r: chex.Array, c: chex.Array, unaided_s: chex.Array,
-                        speed: chex.Array) -> chex.Array:
+                        speed: chex.Array, bias_age_s: chex.Array) -> chex.Array:
     """What FusionNet reads of the innovation r ``[..., 4]``: tilde r = tanh(r / c)
-    (``eq:inno``), log(1 + |r| / c), log(1 + unaided_s / 1 s) and log(1 + |speed| / 1 m/s),
-    ``[..., 10]``.
+    (``eq:inno``), log(1 + |r| / c), log(1 + unaided_s / 1 s), log(1 + |speed| / 1 m/s)
+    and log(1 + bias_age_s / tau) (tau: the bias estimate's 60 s), ``[..., 11]``.
 
     ``unaided_s`` ``[...]`` is how long the prediction has run on the motion model alone
     (:func:`jaxfuse.filter.unaided_clock`). An EKF weighs an innovation against its
@@ -448,11 +448,20 @@ def innovation_features(r: chex.Array, c: chex.Array, unaided_s: chex.Array,
     own conventions; without the speed on a log scale (the chassis channels are scaled
     for 15 m/s) the gain took 0.3 to 0.4 of courses 0.3 rad off at 1.4 m/s on held-out
     drives, where the tuned EKF took almost none.
+
+    ``bias_age_s`` ``[...]`` is how long the gyro bias estimate has learnt
+    (:func:`jaxfuse.filter.bias_clock`), so how far the gyro's heading can be trusted
+    between fixes. Just after power-on the bias is unknown and a 0.25 deg/s bias drifts
+    5 deg in 20 s, so a course over ground is worth half its innovation; once the estimate
+    has settled the gyro holds the heading better than any one course, and taking half of
+    each course's noise made the heading 2 to 8 times worse than with a tenth (city
+    drives, the simulator's segments started with a settled bias).
     """
     return jnp.concatenate(
         [physics.normalize_innovation(r, c), physics.innovation_size(r, c),
          jnp.log1p(jnp.maximum(unaided_s, 0.0))[..., None],
-         jnp.log1p(jnp.abs(speed))[..., None]], axis=-1
+         jnp.log1p(jnp.abs(speed))[..., None],
+         jnp.log1p(jnp.maximum(bias_age_s, 0.0) / physics.YAW_BIAS_TAU_S)[..., None]], axis=-1
     )
 
 

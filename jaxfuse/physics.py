@@ -152,6 +152,11 @@ YAW_BIAS_LIMIT = 0.035  # rad/s (2 deg/s): above any MEMS turn-on bias in the no
 STANDSTILL_SPEED = 0.01  # m/s: wheel speed sensors read exactly 0 when stopped
 
 
+def at_standstill(speed: chex.Array) -> chex.Array:
+    """``[...]`` whether every chassis speed of a cycle ``[..., R]`` (m/s) says stopped."""
+    return jnp.all(jnp.abs(speed) < STANDSTILL_SPEED, axis=-1)
+
+
 def yaw_rate_bias_update(bias: chex.Array, heading_correction: chex.Array,
                          yaw_rate: chex.Array, speed: chex.Array,
                          dt: chex.Array) -> chex.Array:
@@ -182,8 +187,7 @@ def yaw_rate_bias_update(bias: chex.Array, heading_correction: chex.Array,
     most = YAW_BIAS_LIMIT * cycle_s
     bias = bias - jnp.clip(heading_correction, -most, most) / YAW_BIAS_TAU_S
     still_rate = jnp.sum(yaw_rate * dt, axis=-1) / jnp.maximum(cycle_s, 1e-6)
-    stopped = (jnp.all(jnp.abs(speed) < STANDSTILL_SPEED, axis=-1)
-               & (jnp.abs(still_rate - bias) < YAW_BIAS_LIMIT))
+    stopped = at_standstill(speed) & (jnp.abs(still_rate - bias) < YAW_BIAS_LIMIT)
     blend = jnp.minimum(cycle_s / YAW_BIAS_STANDSTILL_TAU_S, 1.0)
     bias = jnp.where(stopped, bias + blend * (still_rate - bias), bias)
     return jnp.clip(bias, -YAW_BIAS_LIMIT, YAW_BIAS_LIMIT)

@@ -132,12 +132,13 @@ def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
 
 
 def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=None,
-                 start_state=None, unaided_s=0.0, yaw_rate_bias=0.0):
+                 start_state=None, unaided_s=0.0, yaw_rate_bias=0.0, bias_age_s=0.0):
     """:class:`jaxfuse.losses.LossTerms` of the filter on one segment, started from
     ``start_state`` ``[4]`` (default: the truth, ``drive.initial_state``) dead-reckoned
-    for ``unaided_s`` seconds, with the gyro bias estimate ``yaw_rate_bias`` (rad/s)."""
+    for ``unaided_s`` seconds, with the gyro bias estimate ``yaw_rate_bias`` (rad/s)
+    learnt for ``bias_age_s`` seconds."""
     start = drive.initial_state if start_state is None else start_state
-    carry = jf.init_carry(model, start, unaided_s, yaw_rate_bias)
+    carry = jf.init_carry(model, start, unaided_s, yaw_rate_bias, bias_age_s)
     _, out = jf.run(model, params, carry, schema.drive_cycles(drive), dropout_rng)
     return losses.total_loss(
         out.predicted, out.updated, out.validity_logits, drive, loss_config, out.gain, start,
@@ -152,7 +153,8 @@ def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None
     size = batch.truth.shape[0]
     keys = None if dropout_rng is None else jax.random.split(dropout_rng, size)
     if starts is None:
-        starts = augment.Starts(batch.initial_state, jnp.zeros(size), jnp.zeros(size))
+        zeros = jnp.zeros(size)
+        starts = augment.Starts(batch.initial_state, zeros, zeros, zeros)
     terms = jax.vmap(
         lambda drive, key, start: segment_loss(model, params, drive, loss_config, key, *start)
     )(batch, keys, starts)

@@ -139,6 +139,21 @@ def test_unaided_clock_grows_without_fixes_and_shrinks_by_the_gain(model, zero_p
     np.testing.assert_allclose(final.unaided_s, expected, rtol=1e-5)
 
 
+def test_the_bias_clock_counts_cycles_with_a_heading_or_at_a_standstill(model, zero_params,
+                                                                        drive):
+    moving, stopped = jnp.full(20, 5.0), jnp.zeros(20)
+    assert float(jf.bias_clock(10.0, 0.2, jnp.array(True), moving)) == pytest.approx(10.2)
+    assert float(jf.bias_clock(10.0, 0.2, jnp.array(False), stopped)) == pytest.approx(10.2)
+    assert float(jf.bias_clock(10.0, 0.2, jnp.array(False), moving)) == pytest.approx(10.0)
+    final, _ = jf.make_run(model)(zero_params, jf.init_carry(model, drive.initial_state,
+                                                             bias_age_s=30.0),
+                                  schema.drive_cycles(drive))
+    cycles = schema.drive_cycles(drive)
+    dt = np.asarray(cycles.frames.dt).sum(-1)
+    headed = np.asarray(schema.usable(cycles.gnss)) & np.isfinite(np.asarray(drive.gnss.z[:, 3]))
+    assert float(final.bias_age_s) == pytest.approx(30.0 + dt[headed].sum(), rel=1e-5)
+
+
 def test_unmeasured_component_is_not_corrected(model, params, drive):
     z = np.array(drive.gnss.z)
     available = np.ones_like(drive.gnss.available)

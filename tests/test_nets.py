@@ -23,8 +23,9 @@ def test_parameter_shapes_follow_the_paper_structure(model, params):
     # The encoder's one dense layer, as its window block and the rest; then the decoder.
     window_in = fusion["window_block"]["kernel"].shape[0]
     step_in = fusion["step_block"]["kernel"].shape[0]
-    # [R_n, window, tilde r_n, log(1 + |r| / c), log(1 + unaided_s), log(1 + |v|)]
-    assert window_in + step_in == model.measurement_lstm + 20 * model.motion_feature_dim + 10
+    # [R_n, window, tilde r_n, log(1 + |r| / c), log(1 + unaided_s), log(1 + |v|),
+    #  log(1 + bias_age_s / tau)]
+    assert window_in + step_in == model.measurement_lstm + 20 * model.motion_feature_dim + 11
     assert "bias" not in fusion["window_block"]
     assert len(fusion["decoder_mlp"]) == 2 and "cell" in fusion
     assert fusion["output"]["kernel"].shape[-1] == 4  # o
@@ -139,16 +140,18 @@ def test_gnss_quality_inputs_flag_absent_fields():
 
 
 def test_innovation_features_layout():
-    """[tanh(r / c), log(1 + |r| / c), log(1 + unaided s), log(1 + |speed|)]; a reversing
-    car's speed reads like a forward one's."""
+    """[tanh(r / c), log(1 + |r| / c), log(1 + unaided s), log(1 + |speed|), log(1 + bias
+    age / 60 s)]; a reversing car's speed reads like a forward one's."""
     r = jnp.array([[10.0, -10.0, 0.5, -0.2], [0.0, 0.0, 0.0, 0.0]])
     c = jnp.array([5.0, 5.0, 1.0, 0.2])
-    x = np.asarray(nets.innovation_features(r, c, jnp.array([3.0, -1.0]), jnp.array([-1.5, 20.0])))
+    x = np.asarray(nets.innovation_features(r, c, jnp.array([3.0, -1.0]), jnp.array([-1.5, 20.0]),
+                                            jnp.array([0.0, 120.0])))
     assert x.shape == (2, nets.INNOVATION_FEATURES)
     np.testing.assert_allclose(x[0, :4], np.tanh([2.0, -2.0, 0.5, -1.0]), rtol=1e-6)
     np.testing.assert_allclose(x[0, 4:8], np.log1p([2.0, 2.0, 0.5, 1.0]), rtol=1e-6)
     np.testing.assert_allclose(x[:, 8], np.log1p([3.0, 0.0]), rtol=1e-6)  # clock floored at 0
     np.testing.assert_allclose(x[:, 9], np.log1p([1.5, 20.0]), rtol=1e-6)
+    np.testing.assert_allclose(x[:, 10], np.log1p([0.0, 2.0]), rtol=1e-6)
 
 
 def test_saved_model_configs_get_the_fields_added_since_at_their_old_values():

@@ -98,13 +98,15 @@ def speed_near_chassis(speed: torch.Tensor, chassis_speed: torch.Tensor) -> torc
 
 
 def innovation_features(r: torch.Tensor, c: torch.Tensor, unaided_s: torch.Tensor,
-                        speed: torch.Tensor) -> torch.Tensor:
+                        speed: torch.Tensor, bias_age_s: torch.Tensor) -> torch.Tensor:
     """What FusionNet reads of the innovation (``nets.innovation_features``): tanh(r / c),
-    log(1 + |r| / c), log(1 + unaided_s) and log(1 + |speed|),
-    ``[..., 4], [...], [...] -> [..., 10]``."""
+    log(1 + |r| / c), log(1 + unaided_s), log(1 + |speed|) and log(1 + bias_age_s / tau),
+    ``[..., 4], [...], [...], [...] -> [..., 11]``."""
     return torch.cat([torch.tanh(r / c), torch.log1p(r.abs() / c),
                       torch.log1p(unaided_s.clamp(min=0.0))[..., None],
-                      torch.log1p(speed.abs())[..., None]], dim=-1)
+                      torch.log1p(speed.abs())[..., None],
+                      torch.log1p(bias_age_s.clamp(min=0.0) / physics.YAW_BIAS_TAU_S)[..., None]],
+                     dim=-1)
 
 
 def control_from_frames(frames: schema.SensorFrames) -> torch.Tensor:
@@ -506,7 +508,8 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     r = state_difference(z, reference)
     cycle_s = p.dt.sum(-1)
     unaided_s = carry.unaided_s + cycle_s
-    innovation = innovation_features(r, tm.innovation_scale, unaided_s, p.u[..., -1, 0])
+    innovation = innovation_features(r, tm.innovation_scale, unaided_s, p.u[..., -1, 0],
+                                     carry.bias_age_s)
 
     measurement_lstm, feature, logits = tm.measure(carry.measurement_lstm, p.measurement_input)
     fusion_lstm, o = tm.fuse(carry.fusion_lstm, feature, window, innovation)
@@ -544,6 +547,10 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
             carry.yaw_rate_bias,
             torch.where(reset_psi, 0.0, gain[..., _HEADING] * r[..., _HEADING]).detach(),
             p.u[..., 2], p.u[..., 0], p.dt),
+        # jf.bias_clock: seconds with a heading measurement or at a standstill.
+        bias_age_s=carry.bias_age_s + torch.where(
+            from_gnss[..., _HEADING] | (p.u[..., 0].abs() < physics.STANDSTILL_SPEED).all(-1),
+            cycle_s, 0.0),
     )
     measurement = torch.where(observed, z, torch.nan)
     return next_carry, jf.FilterOutputs(predicted, x_upd, logits, gain, measurement)
@@ -566,6 +573,7 @@ def init_carry(tm: TorchFusionModel, initial_state: torch.Tensor) -> jf.FilterCa
         lost_offset=zeros(3),
         unaided_s=zeros(),
         yaw_rate_bias=zeros(),
+        bias_age_s=zeros(),
     )
 
 
@@ -574,8 +582,9 @@ def carry_from_jaxfuse(carry: jf.FilterCarry, device: torch.device | str = "cpu"
     """A jaxfuse :class:`jaxfuse.filter.FilterCarry` (jax or numpy arrays) as the
     reference's (torch tensors, the same dtypes), every field: state, motion window, both LSTM
     carries (c, h), the recovery clocks (lost_s, lost_offset), the unaided clock
-    (unaided_s) and the gyro bias estimate (yaw_rate_bias). A handed-over filter
-    continues exactly where the other one was, a half-counted recovery included."""
+    (unaided_s) and the gyro bias estimate and its age (yaw_rate_bias, bias_age_s). A
+    handed-over filter continues exactly where the other one was, a half-counted recovery
+    included."""
     return to_torch(jf.FilterCarry(*carry), device)  # a carry of fewer fields fails
 
 
