@@ -153,8 +153,10 @@ def test_warm_starts_hold_the_segments_gyro_bias_and_cold_ones_none():
     imu = batch.frames.imu.at[..., schema.IMU_GZ].set(true_rate + bias[:, None])
     biased = batch._replace(frames=batch.frames._replace(imu=imu))
     np.testing.assert_allclose(augment.segment_gyro_bias(biased), bias, atol=1e-5)
-    warm = np.asarray(augment.warm_gyro_biases(biased, jax.random.key(3), 0.5, 0.0005))
+    warm, age = (np.asarray(a) for a in augment.warm_gyro_biases(
+        biased, jax.random.key(3), 0.5, 0.0005, (60.0, 900.0)))
     cold = warm == 0.0
     assert abs(cold.mean() - 0.5) < 0.1
+    assert np.all(age[cold] == 0.0) and np.all((age[~cold] >= 60.0) & (age[~cold] <= 900.0))
     residual = warm[~cold] - np.asarray(bias)[~cold]
     assert 0.0003 < residual.std() < 0.0008
