@@ -124,12 +124,14 @@ def test_missing_epoch_skips_the_fix_and_holds_lstms(model, params, drive):
     assert not np.allclose(final.motion_window, carry.motion_window)  # motion still advances
 
 
-def test_unaided_clock_grows_without_fixes_and_shrinks_by_the_gain(model, zero_params, drive):
-    """The clock FusionNet reads: + the cycle's seconds, then x (1 - the position gain
-    applied); with zero networks the gain is 1/2 on every fix and 0 without one."""
-    start = jf.init_carry(model, jnp.asarray(drive.initial_state), 30.0)
-    final, out = jf.make_run(model)(zero_params, start, schema.drive_cycles(drive))
-    dt = np.asarray(schema.drive_cycles(drive).frames.dt).sum(-1)
+def test_the_clocks_fusionnet_reads_over_a_drive(model, zero_params, drive):
+    """The unaided clock: + the cycle's seconds, then x (1 - the position gain applied);
+    with zero networks the gain is 1/2 on every fix and 0 without one. The bias age:
+    + the seconds of every cycle with a heading measurement (no standstill here)."""
+    start = jf.init_carry(model, jnp.asarray(drive.initial_state), 30.0, bias_age_s=30.0)
+    cycles = schema.drive_cycles(drive)
+    final, out = jf.make_run(model)(zero_params, start, cycles)
+    dt = np.asarray(cycles.frames.dt).sum(-1)
     available = np.asarray(drive.gnss.available)
     assert not available.all() and available.any()
     np.testing.assert_allclose(np.asarray(out.gain)[:, :2], 0.5 * available[:, None] * [1, 1])
@@ -137,21 +139,15 @@ def test_unaided_clock_grows_without_fixes_and_shrinks_by_the_gain(model, zero_p
     for n in range(dt.shape[0]):
         expected = (expected + dt[n]) * (0.5 if available[n] else 1.0)
     np.testing.assert_allclose(final.unaided_s, expected, rtol=1e-5)
+    headed = np.asarray(schema.usable(cycles.gnss)) & np.isfinite(np.asarray(drive.gnss.z[:, 3]))
+    assert float(final.bias_age_s) == pytest.approx(30.0 + dt[headed].sum(), rel=1e-5)
 
 
-def test_the_bias_clock_counts_cycles_with_a_heading_or_at_a_standstill(model, zero_params,
-                                                                        drive):
+def test_the_bias_clock_counts_cycles_with_a_heading_or_at_a_standstill():
     moving, stopped = jnp.full(20, 5.0), jnp.zeros(20)
     assert float(jf.bias_clock(10.0, 0.2, jnp.array(True), moving)) == pytest.approx(10.2)
     assert float(jf.bias_clock(10.0, 0.2, jnp.array(False), stopped)) == pytest.approx(10.2)
     assert float(jf.bias_clock(10.0, 0.2, jnp.array(False), moving)) == pytest.approx(10.0)
-    final, _ = jf.make_run(model)(zero_params, jf.init_carry(model, drive.initial_state,
-                                                             bias_age_s=30.0),
-                                  schema.drive_cycles(drive))
-    cycles = schema.drive_cycles(drive)
-    dt = np.asarray(cycles.frames.dt).sum(-1)
-    headed = np.asarray(schema.usable(cycles.gnss)) & np.isfinite(np.asarray(drive.gnss.z[:, 3]))
-    assert float(final.bias_age_s) == pytest.approx(30.0 + dt[headed].sum(), rel=1e-5)
 
 
 def test_unmeasured_component_is_not_corrected(model, params, drive):

@@ -433,6 +433,11 @@ def prepare(tm: TorchFusionModel, frames: schema.SensorFrames, gnss: schema.Gnss
                     gnss.latency)  # eq:apply_res
 
 
+def at_standstill(speed: torch.Tensor) -> torch.Tensor:
+    """``physics.at_standstill``: ``[..., R]`` -> ``[...]``."""
+    return (speed.abs() < physics.STANDSTILL_SPEED).all(-1)
+
+
 def yaw_rate_bias_update(bias: torch.Tensor, heading_correction: torch.Tensor,
                          yaw_rate: torch.Tensor, speed: torch.Tensor,
                          dt: torch.Tensor) -> torch.Tensor:
@@ -441,8 +446,7 @@ def yaw_rate_bias_update(bias: torch.Tensor, heading_correction: torch.Tensor,
     most = physics.YAW_BIAS_LIMIT * cycle_s
     bias = bias - torch.clamp(heading_correction, -most, most) / physics.YAW_BIAS_TAU_S
     still_rate = (yaw_rate * dt).sum(-1) / cycle_s.clamp(min=1e-6)
-    stopped = ((speed.abs() < physics.STANDSTILL_SPEED).all(-1)
-               & ((still_rate - bias).abs() < physics.YAW_BIAS_LIMIT))
+    stopped = at_standstill(speed) & ((still_rate - bias).abs() < physics.YAW_BIAS_LIMIT)
     blend = (cycle_s / physics.YAW_BIAS_STANDSTILL_TAU_S).clamp(max=1.0)
     bias = torch.where(stopped, bias + blend * (still_rate - bias), bias)
     return bias.clamp(-physics.YAW_BIAS_LIMIT, physics.YAW_BIAS_LIMIT)
@@ -549,7 +553,7 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
             p.u[..., 2], p.u[..., 0], p.dt),
         # jf.bias_clock: seconds with a heading measurement or at a standstill.
         bias_age_s=carry.bias_age_s + torch.where(
-            from_gnss[..., _HEADING] | (p.u[..., 0].abs() < physics.STANDSTILL_SPEED).all(-1),
+            from_gnss[..., _HEADING] | at_standstill(p.u[..., 0]),
             cycle_s, 0.0),
     )
     measurement = torch.where(observed, z, torch.nan)
