@@ -18,7 +18,8 @@ reporting an optimistic std, satellites, DOP and a Doppler speed and course (non
 Each drive is read as ``python -m jaxfuse.evaluate --drive`` reads it (at the model's R).
 Whole-drive RMSE against the truth, every 100 Hz step, of the learned filter
 (``--checkpoint``, default the shipped model) and the tuned EKF (``--ekf_params``, default
-the main job's), overall and while stopped.
+the main job's), overall and while stopped, and the position's in the canyon stretches
+and in open sky apart.
 """
 
 from __future__ import annotations
@@ -178,21 +179,39 @@ def write_city_drive(folder: Path, rng: np.random.Generator, duration_s: float,
         {"format": "jaxfuse-log", "version": 1, "origin": None, "gnss_latency_s": LATENCY_S}))
 
 
+def canyon_steps(drive: schema.Drive) -> np.ndarray:
+    """``[T]`` bool: the steps since a fix from a canyon stretch, which this script's
+    receiver reports with a DOP of 1.8 to 4.0 (0.6 to 1.3 in open sky)."""
+    r = schema.predictions_per_update(drive)
+    dop = np.where(np.asarray(drive.gnss.available), np.asarray(drive.gnss.dop), np.nan)
+    last = np.flatnonzero(np.isfinite(dop))
+    held = dop[last[np.maximum(np.searchsorted(last, np.arange(dop.size), "right") - 1, 0)]]
+    return np.repeat(held > 1.5, r)
+
+
 def drive_errors(methods, drive: schema.Drive) -> dict:
-    """Whole-drive position / speed / heading RMSE of each method, and heading while
-    stopped (true speed below 0.1 m/s)."""
+    """Whole-drive position / speed / heading RMSE of each method, heading while stopped
+    (true speed below 0.1 m/s), and position in the canyon stretches and in open sky."""
     batch = jax.tree.map(lambda a: np.asarray(a)[None], drive)
     stopped = drive.truth[:, 2] < 0.1
+    canyon = canyon_steps(drive)
     rows = {}
     for name, method in methods.items():
         estimates = run_method(method, batch)
         m = metrics.compute_metrics(estimates, batch, method.has_heading)
         frames = np.asarray(metrics.frame_estimates(estimates.predicted, estimates.updated))[0]
         heading_error = np.angle(np.exp(1j * (frames[:, 3] - drive.truth[:, 3])))
+        squared = np.sum((frames[:, :2] - drive.truth[:, :2]) ** 2, axis=1)
         rows[name] = {"position": m.position_rmse, "speed": m.speed_rmse,
                       "heading": m.heading_rmse,
-                      "heading_stopped": float(np.sqrt(np.mean(heading_error[stopped] ** 2)))}
+                      "heading_stopped": float(np.sqrt(np.mean(heading_error[stopped] ** 2))),
+                      "position_canyon": _rms(squared[canyon]),
+                      "position_open_sky": _rms(squared[~canyon])}
     return rows
+
+
+def _rms(squared: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(squared))) if squared.size else float("nan")
 
 
 def main(argv):
@@ -219,12 +238,14 @@ def main(argv):
         cells = [f"{r['position']:.3f} / {r['speed']:.3f} / {r['heading']:.4f} "
                  f"({r['heading_stopped']:.4f})" for r in rows.values()]
         print(f"| {folder.name} | {' | '.join(cells)} |", flush=True)
-    mean = {name: {k: float(np.mean([r[name][k] for r in results.values()]))
-                   for k in ("position", "speed", "heading", "heading_stopped")}
+    mean = {name: {k: float(np.nanmean([r[name][k] for r in results.values()]))
+                   for k in next(iter(results.values()))[name]}
             for name in methods}
     cells = [f"{r['position']:.3f} / {r['speed']:.3f} / {r['heading']:.4f} "
              f"({r['heading_stopped']:.4f})" for r in mean.values()]
     print(f"| mean of drives | {' | '.join(cells)} |")
+    cells = [f"{r['position_canyon']:.3f} / {r['position_open_sky']:.3f}" for r in mean.values()]
+    print(f"| position, canyon / open sky (mean of drives with each) | {' | '.join(cells)} |")
     common.write_json(cli.JSON.value, {**common.environment(), "drives": results, "mean": mean})
     scratch.cleanup()
 
