@@ -12,6 +12,9 @@ os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax")
 )
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+# Tests check what is computed, not how fast: XLA's cheaper compile pipeline cuts compile
+# time by about a fifth (benchmarks measure the optimised one).
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +24,16 @@ import pytest
 from configs import tiny
 from jaxfuse import filter as jf
 from jaxfuse import nets, schema
+
+# Fixtures that run train() in this process: their tests reuse the main job's compiled
+# steps (training.compiled_steps), so pytest-xdist keeps them on one worker.
+_TRAINS_IN_PROCESS = {"main_job", "uninterrupted"}
+
+
+def pytest_collection_modifyitems(items):
+    for item in items:
+        if _TRAINS_IN_PROCESS.intersection(item.fixturenames):
+            item.add_marker(pytest.mark.xdist_group("trains_in_process"))
 
 
 def tiny_model_config():
