@@ -11,7 +11,7 @@ from pathlib import Path
 os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax")
 )
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 # Tests check what is computed, not how fast: XLA's cheaper compile pipeline cuts compile
 # time by about a fifth (benchmarks measure the optimised one).
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")

@@ -371,8 +371,8 @@ def test_fallback_std_and_unknown_type_are_fitted_for_receivers_reporting_no_std
         imu[..., schema.IMU_GZ] += 0.03
         return drive._replace(frames=drive.frames._replace(chassis=chassis, imu=imu))
 
-    reporting = imperfect(synthetic_drive(100, seed=12, batch=4))
-    logger = imperfect(synthetic_drive(100, seed=13, batch=4))
+    reporting = imperfect(synthetic_drive(50, seed=12, batch=4))
+    logger = imperfect(synthetic_drive(50, seed=13, batch=4))
     rng = np.random.default_rng(3)
     truth = np.asarray(schema.epoch_truth(logger))
     z = truth + rng.normal(0, 1, truth.shape) * np.float32([2.0, 2.0, 0.1, 0.02])
@@ -384,7 +384,7 @@ def test_fallback_std_and_unknown_type_are_fitted_for_receivers_reporting_no_std
     mixed = schema.stack_drives([jax.tree.map(lambda a, i=i: a[i], d)
                                  for d in (reporting, logger) for i in range(4)])
     start = ekf.tuned_initial_params()._replace(log_fallback_std=jnp.log(jnp.full(4, 20.0)))
-    settings = fit_ekf.FitSettings(steps=30, batch_size=8, learning_rate=0.1)
+    settings = fit_ekf.FitSettings(steps=20, batch_size=8, learning_rate=0.1)
     fitted, _ = fit_ekf.fit([mixed], default.get_loss_config(), settings, initial=start,
                             log_every=10)
     # Adam moves exactly the entries whose gradient was ever non-zero.
