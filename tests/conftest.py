@@ -34,6 +34,9 @@ def pytest_collection_modifyitems(items):
     for item in items:
         if _TRAINS_IN_PROCESS.intersection(item.fixturenames):
             item.add_marker(pytest.mark.xdist_group("trains_in_process"))
+    # The longest work first, so that neither worker is left with it while the other idles.
+    items.sort(key=lambda item: not (item.get_closest_marker("xdist_group")
+                                     or item.get_closest_marker("slow")))
 
 
 def tiny_model_config():

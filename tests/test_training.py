@@ -149,6 +149,7 @@ _MULTI_DEVICE = textwrap.dedent(
 )
 
 
+@pytest.mark.slow
 def test_data_parallel_loss_equals_single_device():
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
     out = subprocess.run(
@@ -164,6 +165,7 @@ def _checkpoint_steps(workdir: Path) -> set[int]:
     return {int(p.name) for p in (workdir / "checkpoints").glob("[0-9]*") if p.name.isdigit()}
 
 
+@pytest.mark.slow
 def test_killed_then_resumed_matches_uninterrupted(tmp_path):
     """train.py killed with SIGKILL (after a checkpoint appears, plus a random delay that
     lands in training, evaluating or saving) resumes and ends with the same parameters as
