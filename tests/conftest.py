@@ -123,6 +123,32 @@ def zero_params(params):
     return jax.tree.map(jnp.zeros_like, params)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def agrobot_evaluated_optimised():
+    """Agrobot's evaluation (its TCN and the TCN's Jacobian on every cycle) runs six times
+    slower on XLA's cheaper pipeline: 82 s of the tiny main job's 118 s report, against
+    14 s optimised. Only that compile takes the optimised pipeline, so the compiles that
+    the train.py subprocesses share with the main job keep their cache keys."""
+    from jaxfuse import evaluate
+    from jaxfuse.baselines import agrobot
+
+    run_method = evaluate.run_method
+    cheaper = jax.config.values["jax_disable_most_optimizations"]
+
+    def optimised_for_agrobot(method, drive):
+        if method.run is not agrobot.run:
+            return run_method(method, drive)
+        jax.config.update("jax_disable_most_optimizations", False)
+        try:
+            return run_method(method, drive)  # compiled (synchronously) inside this call
+        finally:
+            jax.config.update("jax_disable_most_optimizations", cheaper)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(evaluate, "run_method", optimised_for_agrobot)
+        yield
+
+
 @pytest.fixture(scope="session")
 def main_job(tmp_path_factory):
     """``python train.py --config configs/tiny.py --workdir W``, in this process (its
