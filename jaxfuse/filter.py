@@ -165,7 +165,8 @@ def unaided_clock(unaided_s: chex.Array, position_gain: chex.Array) -> chex.Arra
     measured, 1 for a reset) to a prediction ``unaided_s`` ``[]`` old.
 
     A proxy for what an EKF's covariance carries (not in the paper): an accepted fix
-    (gain 1) resets it, a refused or missing one lets it grow with the cycles, and a
+    (gain 1) resets it, a refused or missing one lets it grow with the cycles' seconds
+    of driving (:func:`jaxfuse.physics.moving_dt`: not while the car stands), and a
     steady gain w holds it near cycle_s (1 - w) / w. The gain enters without a gradient:
     the clock is an input to FusionNet, not a path for the loss to steer it through.
     """
@@ -310,7 +311,7 @@ def _update(
     r = physics.innovation(z, reference)
     c = jnp.asarray(model.innovation_scale, jnp.float32)
     cycle_s = jnp.sum(frames.dt)
-    unaided_s = carry.unaided_s + cycle_s
+    unaided_s = carry.unaided_s + jnp.sum(physics.moving_dt(frames.dt, u[:, 0]))
     innovation = nets.innovation_features(r, c, unaided_s, u[-1, 0], carry.bias_age_s)
 
     meas_lstm, feature, logits = model.apply(

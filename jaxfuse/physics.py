@@ -157,6 +157,15 @@ def at_standstill(speed: chex.Array) -> chex.Array:
     return jnp.all(jnp.abs(speed) < STANDSTILL_SPEED, axis=-1)
 
 
+def moving_dt(dt: chex.Array, speed: chex.Array) -> chex.Array:
+    """``[..., R]`` each frame's seconds ``dt`` where its chassis speed ``[..., R]`` (m/s)
+    says the car moves, 0 where it stands: a stopped car's position does not drift, so
+    neither filter's position uncertainty may grow then. Both filters grew it by the clock
+    before, and at every stop at the lights the learned filter, seeing its position a
+    stop's length older, took the next fixes more strongly."""
+    return jnp.where(jnp.abs(speed) < STANDSTILL_SPEED, 0.0, dt)
+
+
 def yaw_rate_bias_update(bias: chex.Array, heading_correction: chex.Array,
                          yaw_rate: chex.Array, speed: chex.Array,
                          dt: chex.Array) -> chex.Array:

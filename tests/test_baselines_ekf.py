@@ -581,10 +581,29 @@ def test_legacy_params_record_loads_with_defaults(tmp_path, legacy_format):
     path = tmp_path / "old.json"
     integrity.write_json_record(path, legacy_format, arrays, {})
     loaded = ekf.load_params(path)
-    # As it was fitted: no gyro bias estimate; the adaptive noise on, as tuned.
-    expected = params._replace(yaw_rate_bias=jnp.zeros((), jnp.float32))
+    # As it was fitted: no gyro bias estimate where the record lacks it; the adaptive
+    # noise and the standstill hold on, as tuned.
+    expected = params._replace(yaw_rate_bias=jnp.asarray(
+        0.0 if "yaw_rate_bias" in lacking else 1.0, jnp.float32))
     for a, b in zip(expected, loaded, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6)
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(integrity.DamagedFileError):
         ekf.load_params(path)
+
+
+def test_the_tuned_ekfs_position_covariance_does_not_grow_at_a_standstill():
+    """One cycle stopped: the position's process noise accrues only while moving with the
+    standstill switch (the tuned EKF), over every frame without it (the paper's)."""
+    drive = synthetic_drive(num_cycles=2, seed=4)
+    chassis = np.array(drive.frames.chassis)
+    chassis[:, :5] = 0.0
+    frames = jax.tree.map(lambda a: jnp.asarray(a[:20]),
+                          drive.frames._replace(chassis=chassis))
+    growth = {}
+    for switch in (0.0, 1.0):
+        params = ekf.tuned_initial_params()._replace(standstill_hold=jnp.asarray(switch))
+        carry = ekf.init_carry(params, jnp.asarray(drive.initial_state))
+        _, cov = ekf.predict(params, carry, frames)
+        growth[switch] = float(cov[0, 0] - carry.covariance[0, 0])
+    assert growth[0.0] > 0.005 and 0.0 <= growth[1.0] < 0.1 * growth[0.0]

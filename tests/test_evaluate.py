@@ -1,6 +1,7 @@
 """Evaluation: the report's shape, and the whole main job end to end on tiny data."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -98,10 +99,14 @@ def test_comma2k19_report_from_the_trained_checkpoint(main_job, tmp_path):
         pytest.skip(f"comma2k19 sample not found ({error}); set JAXFUSE_COMMA2K19")
     workdir, _ = main_job
     out = tmp_path / "comma"
+    # XLA's optimised pipeline: Agrobot's compile then runs faster than on the cheaper one
+    # (tests/conftest.py), 57 against 74 s for this whole process; none of its shapes are
+    # the main job's, so no cached compile is lost.
     result = subprocess.run(
         [sys.executable, "-m", "jaxfuse.evaluate", f"--checkpoint={workdir / 'best'}",
          f"--comma2k19={segment}", f"--out={out}"],  # the model config from the checkpoint
         cwd=REPO, capture_output=True, text=True, timeout=900,
+        env={**os.environ, "JAX_DISABLE_MOST_OPTIMIZATIONS": "0"},
     )
     assert result.returncode == 0, result.stderr[-3000:]
     data = json.loads((out / "metrics.json").read_text())

@@ -429,3 +429,16 @@ def test_isolated_wild_fixes_never_reset_the_filter(model, params):
     final, out = run(model, params, carry, schema.drive_cycles(wild))
     assert float(final.lost_s[0]) < jf.RECOVERY_S
     assert np.all(np.asarray(out.gain)[:, 0] < 1.0)  # no reset took a wild fix
+
+
+def test_the_unaided_clock_stands_while_the_car_does(model, params, drive, jitted_run):
+    """Half the cycles stopped (every wheel and the speed exactly 0), no fix anywhere: the
+    clock grows by the seconds driven only (physics.moving_dt)."""
+    chassis = np.array(drive.frames.chassis)
+    chassis[:100, :5] = 0.0
+    gnss = drive.gnss._replace(available=np.zeros_like(drive.gnss.available))
+    stopped_then_moving = drive._replace(frames=drive.frames._replace(chassis=chassis),
+                                         gnss=gnss)
+    carry = jf.init_carry(model, drive.initial_state, unaided_s=3.0)
+    final, _ = jitted_run(params, carry, schema.drive_cycles(stopped_then_moving))
+    np.testing.assert_allclose(final.unaided_s, 3.0 + 0.01 * 100, rtol=1e-5)

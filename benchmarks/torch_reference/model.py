@@ -511,7 +511,9 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
         z[..., _HEADING:], reference[..., _HEADING:], p.u[..., -1, 0:1])], dim=-1)
     r = state_difference(z, reference)
     cycle_s = p.dt.sum(-1)
-    unaided_s = carry.unaided_s + cycle_s
+    # physics.moving_dt: the clock stands while the car does.
+    moving = torch.where(p.u[..., 0].abs() < physics.STANDSTILL_SPEED, 0.0, p.dt)
+    unaided_s = carry.unaided_s + moving.sum(-1)
     innovation = innovation_features(r, tm.innovation_scale, unaided_s, p.u[..., -1, 0],
                                      carry.bias_age_s)
 

@@ -127,6 +127,10 @@ class EkfParams(NamedTuple):
         updated after each cycle from the heading correction and at standstill
         (:func:`jaxfuse.physics.yaw_rate_bias_update`, the learned filter's own
         estimator); 0.0: none (the paper's EKF). A switch, not fitted.
+      standstill_hold: ``[]`` 1.0: the position's process noise accrues only over frames
+        in which the chassis says the car moves (:func:`jaxfuse.physics.moving_dt`), so a
+        car waiting at the lights does not grow its covariance and take the next fixes
+        more strongly; 0.0: over every frame (the paper's EKF). A switch, not fitted.
     """
 
     log_process_std: chex.Array
@@ -145,6 +149,7 @@ class EkfParams(NamedTuple):
     log_adaptive_prior: chex.Array
     log_adaptive_floor: chex.Array
     yaw_rate_bias: chex.Array
+    standstill_hold: chex.Array
 
 
 class AdaptiveNoise(NamedTuple):
@@ -224,6 +229,7 @@ def paper_params() -> EkfParams:
         log_adaptive_prior=jnp.log(jnp.full((4,), 2.0, jnp.float32)),
         log_adaptive_floor=jnp.log(jnp.array([0.1, 0.1, 0.02, 0.002], jnp.float32)),
         yaw_rate_bias=jnp.zeros((), jnp.float32),
+        standstill_hold=jnp.zeros((), jnp.float32),
     )
 
 
@@ -243,6 +249,7 @@ def tuned_initial_params() -> EkfParams:
         chassis_speed=jnp.ones((), jnp.float32),
         adaptive_noise=jnp.ones((), jnp.float32),
         yaw_rate_bias=jnp.ones((), jnp.float32),
+        standstill_hold=jnp.ones((), jnp.float32),
     )
 
 
@@ -370,7 +377,10 @@ def predict(
     predicted = physics.rollout(carry.state, u, frames.dt)
     before = jnp.concatenate([carry.state[None], predicted[:-1]], axis=0)
     jacobians = physics.motion_jacobian(before, u, frames.dt)
-    process = jnp.exp(2.0 * params.log_process_std)[None, :] * frames.dt[:, None]
+    position_dt = jnp.where(params.standstill_hold > 0.5,
+                            physics.moving_dt(frames.dt, u[:, 0]), frames.dt)
+    dt = jnp.stack([position_dt, position_dt, frames.dt, frames.dt], axis=-1)
+    process = jnp.exp(2.0 * params.log_process_std)[None, :] * dt
 
     def step(cov, xs):
         f, q = xs
@@ -557,14 +567,18 @@ def run(
                         cycles)
 
 
-FORMAT = "jaxfuse.ekf_params/4"
+FORMAT = "jaxfuse.ekf_params/5"
 ADAPTIVE_FIELDS = ("adaptive_noise", "log_adaptive_epochs", "log_adaptive_prior",
                    "log_adaptive_floor")
-# Older records load with defaults for the fields they lack: version 3 lacked the gyro
-# bias switch (off: as it was fitted); version 2 also lacked the adaptive noise fields
-# (the tuned EKF's defaults, :func:`tuned_initial_params`: adaptation on).
-LEGACY_FORMATS = {"jaxfuse.ekf_params/3": ("yaw_rate_bias",),
-                  "jaxfuse.ekf_params/2": ("yaw_rate_bias", *ADAPTIVE_FIELDS)}
+# Older records load with defaults for the fields they lack: version 4 lacked the
+# standstill switch (on, as tuned: a record fitted without it scored better with it on the
+# city drives, README); version 3 also the gyro bias switch (off: as it was fitted);
+# version 2 also the adaptive noise fields (the tuned EKF's defaults,
+# :func:`tuned_initial_params`: adaptation on).
+LEGACY_FORMATS = {"jaxfuse.ekf_params/4": ("standstill_hold",),
+                  "jaxfuse.ekf_params/3": ("standstill_hold", "yaw_rate_bias"),
+                  "jaxfuse.ekf_params/2": ("standstill_hold", "yaw_rate_bias",
+                                           *ADAPTIVE_FIELDS)}
 
 
 def _legacy_defaults(fields: tuple[str, ...]) -> dict[str, np.ndarray]:
