@@ -607,3 +607,23 @@ def test_the_tuned_ekfs_position_covariance_does_not_grow_at_a_standstill():
         _, cov = ekf.predict(params, carry, frames)
         growth[switch] = float(cov[0, 0] - carry.covariance[0, 0])
     assert growth[0.0] > 0.005 and 0.0 <= growth[1.0] < 0.1 * growth[0.0]
+
+
+def test_a_course_pointing_backwards_while_reversing_is_turned_with_the_chassis_switch():
+    """A single antenna's course over ground while the chassis says the car reverses at
+    2 m/s points pi from the car's heading: the tuned EKF takes it as the heading, the
+    paper's (no chassis speed) as a heading pi off."""
+    gnss = schema.GnssEpochs(
+        z=jnp.array([0.0, 0.0, 2.0, 0.3 + np.pi - 2 * np.pi]), std=jnp.full(4, jnp.nan),
+        num_satellites=jnp.asarray(12.0), dop=jnp.asarray(1.0),
+        solution_type=jnp.asarray(int(schema.SolutionType.SINGLE)),
+        available=jnp.asarray(True), latency=jnp.zeros(()))
+    x_pred = jnp.array([0.0, 0.0, -2.0, 0.3])
+    cov = jnp.diag(jnp.array([1.0, 1.0, 0.1, 0.01]))
+    headings = {}
+    for switch in (0.0, 1.0):
+        params = ekf.tuned_initial_params()._replace(chassis_speed=jnp.asarray(switch),
+                                                     gate=jnp.full(4, ekf.GATE_OPEN))
+        x, *_ = ekf.update(params, x_pred, cov, gnss, speed_reference=jnp.asarray(-2.0))
+        headings[switch] = float(physics.wrap_angle(x[3] - 0.3))
+    assert abs(headings[1.0]) < 1e-3 and abs(headings[0.0]) > 0.5

@@ -112,7 +112,11 @@ class EkfParams(NamedTuple):
         message, NaN, no geometry) the chassis' speed is used as one, with std
         ``exp(log_chassis_speed_std)``; 0.0: never (the paper's EKF). The state speed
         integrates the chassis' acceleration, whose grade and bias errors make it drift
-        by tens of m/s in a long tunnel otherwise. A switch, not fitted.
+        by tens of m/s in a long tunnel otherwise. On, the chassis' speed also refuses a
+        GNSS speed it contradicts (:func:`jaxfuse.schema.speed_agrees`) and turns a course
+        over ground that points backwards while the car reverses
+        (:func:`jaxfuse.physics.heading_of_course`), as in the learned filter. A switch,
+        not fitted.
       log_chassis_speed_std: ``[]`` log std of that speed measurement (m/s), fitted.
       adaptive_noise: ``[]`` 1.0: where the receiver reports no std the measurement
         variance is estimated from the innovations (see the module docstring); 0.0: the
@@ -451,8 +455,9 @@ def update(
       x_measured: the predicted state at the time the fix was measured (a delayed fix),
         whose innovation corrects ``x_pred``; None for ``x_pred`` itself.
       rejected: ``[4]`` consecutive credible, gated-out fixes so far (None: zeros).
-      speed_reference: the chassis' speed at the epoch (m/s) for :func:`reset_credible`
-        and as the stand-in speed measurement (``params.chassis_speed``); None: neither.
+      speed_reference: the chassis' speed at the epoch (m/s, signed) for
+        :func:`reset_credible`, as the stand-in speed measurement and to turn a course
+        pointing backwards while reversing (``params.chassis_speed``); None: none of it.
       noise: the adaptive noise statistics so far (None: :func:`init_noise`).
 
     Returns:
@@ -469,6 +474,11 @@ def update(
         agrees = schema.speed_agrees(gnss, speed_reference) | (params.chassis_speed < 0.5)
         measured = measured.at[2].set(measured[2] & agrees)
     z = jnp.where(observed, gnss.z, x_measured)  # before any arithmetic: no NaN in gradients
+    if speed_reference is not None:
+        # A single antenna's course points backwards while the chassis says the car
+        # reverses: the learned filter's rule.
+        course = physics.heading_of_course(z[3], x_measured[3], speed_reference)
+        z = z.at[3].set(jnp.where(params.chassis_speed > 0.5, course, z[3]))
     residual = physics.innovation(z, x_measured)
     variance = measurement_variance(params, gnss)
     adapt = (params.adaptive_noise > 0.5) & ~std_reported(gnss)
