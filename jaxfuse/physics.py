@@ -160,9 +160,8 @@ def at_standstill(speed: chex.Array) -> chex.Array:
 def moving_dt(dt: chex.Array, speed: chex.Array) -> chex.Array:
     """``[..., R]`` each frame's seconds ``dt`` where its chassis speed ``[..., R]`` (m/s)
     says the car moves, 0 where it stands: a stopped car's position does not drift, so
-    neither filter's position uncertainty may grow then. Both filters grew it by the clock
-    before, and at every stop at the lights the learned filter, seeing its position a
-    stop's length older, took the next fixes more strongly."""
+    neither filter's position uncertainty (the learned filter's unaided clock, the EKF's
+    process noise) may grow then."""
     return jnp.where(jnp.abs(speed) < STANDSTILL_SPEED, 0.0, dt)
 
 
