@@ -97,12 +97,15 @@ class ExportedFilter:
 
     # ---- packing -------------------------------------------------------------------
     def init_carry(self, initial_state, unaided_s: float = 0.0,
-                   yaw_rate_bias: float = 0.0, bias_age_s: float = 0.0) -> jax.Array:
+                   yaw_rate_bias: float = 0.0, bias_age_s: float = 0.0,
+                   speed_scale: float = 1.0, scale_evidence_s: float = 0.0) -> jax.Array:
         """The carry of a filter starting at ``initial_state`` ``[4]`` (x, y, v, psi),
         dead-reckoned for ``unaided_s`` seconds (0: known exactly; a start from one GNSS
         fix should say a few seconds; see ``jaxfuse.filter.init_carry``), with the gyro
         bias estimate ``yaw_rate_bias`` (rad/s; e.g. the last drive's) learnt for
-        ``bias_age_s`` seconds (the last drive's carry's)."""
+        ``bias_age_s`` seconds (the last drive's carry's), and the chassis speed's scale
+        estimate ``speed_scale`` resting on ``scale_evidence_s`` seconds of GNSS speed
+        (the last drive's carry's; 1 and 0: unknown)."""
         carry = np.zeros(self._carry["shape"], np.float32)
         fields = _fields(self._carry)
         offset, shape = fields["state"]
@@ -118,6 +121,13 @@ class ExportedFilter:
         elif bias_age_s:
             raise ValueError("bias_age_s: this export carries no bias age; expected 0.0, "
                              "or re-export the model")
+        for name, value, unknown in (("speed_scale", speed_scale, 1.0),
+                                     ("scale_evidence_s", scale_evidence_s, 0.0)):
+            if name in fields:
+                carry[fields[name][0]] = value
+            elif value != unknown:
+                raise ValueError(f"{name}: this export (version 2 or older) carries no speed "
+                                 f"scale estimate; expected {unknown}, or re-export the model")
         return jax.device_put(carry, self.device)
 
     def unpack_carry(self, carry) -> dict[str, np.ndarray]:

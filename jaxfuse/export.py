@@ -51,7 +51,7 @@ from jaxfuse import cli, integrity, nets, pretrained, schema
 from jaxfuse import filter as jf
 
 FORMAT = "jaxfuse.exported_filter"
-VERSION = 2  # 2: the carry gained yaw_rate_bias
+VERSION = 3  # 2: the carry gained yaw_rate_bias; 3: speed_scale and scale_evidence_s
 SPEC_FILE = "filter.json"
 FILES = {"step": "step.jaxexport", "scan": "scan.jaxexport"}
 
@@ -118,9 +118,14 @@ def carry_fields(model: nets.FusionModel) -> list[dict]:
             {"name": "fusion_lstm.h", "shape": [df]},
             {"name": "lost_s", "shape": [2], "unit": "s (position, heading)"},
             {"name": "lost_offset", "shape": [3], "unit": "m, m, rad"},
-            {"name": "unaided_s", "shape": [], "unit": "s the position has been dead-reckoned"},
+            {"name": "unaided_s", "shape": [],
+             "unit": "s the position has been dead-reckoned while moving"},
             {"name": "yaw_rate_bias", "shape": [], "unit": "rad/s, the gyro bias estimate"},
-            {"name": "bias_age_s", "shape": [], "unit": "s the gyro bias estimate has learnt"}]
+            {"name": "bias_age_s", "shape": [], "unit": "s the gyro bias estimate has learnt"},
+            {"name": "speed_scale", "shape": [],
+             "unit": "the chassis speed's scale estimate (1: none)"},
+            {"name": "scale_evidence_s", "shape": [],
+             "unit": "s of GNSS speed the scale estimate rests on"}]
 
 
 def output_fields(r: int) -> list[dict]:
@@ -158,15 +163,16 @@ def pack_carry(carry: jf.FilterCarry) -> chex.Array:
     """A :class:`jaxfuse.filter.FilterCarry` as the flat array the export carries."""
     return _flatten([carry.state, carry.motion_window, *carry.measurement_lstm,
                      *carry.fusion_lstm, carry.lost_s, carry.lost_offset, carry.unaided_s,
-                     carry.yaw_rate_bias, carry.bias_age_s])
+                     carry.yaw_rate_bias, carry.bias_age_s, carry.speed_scale,
+                     carry.scale_evidence_s])
 
 
 def unpack_carry(model: nets.FusionModel, vector: chex.Array) -> jf.FilterCarry:
     fields, _ = _with_offsets(carry_fields(model))
-    state, window, mc, mh, fc, fh, lost_s, lost_offset, unaided_s, bias, age = _split(
-        vector, fields)
+    (state, window, mc, mh, fc, fh, lost_s, lost_offset, unaided_s, bias, age, scale,
+     evidence) = _split(vector, fields)
     return jf.FilterCarry(state, window, (mc, mh), (fc, fh), lost_s, lost_offset, unaided_s,
-                          bias, age)
+                          bias, age, scale, evidence)
 
 
 def pack_cycles(cycles: schema.Cycles) -> tuple[chex.Array, chex.Array]:

@@ -6,7 +6,9 @@ One cycle (Fig. 3 of the paper):
    corrections delta u and the motion features Q; u_hat = u + delta u (``eq:apply_res``),
    less the carried gyro bias estimate on omega (not in the paper; updated after each
    cycle from the heading correction and at standstill,
-   :func:`jaxfuse.physics.yaw_rate_bias_update`).
+   :func:`jaxfuse.physics.yaw_rate_bias_update`), with the chassis speed in u times the
+   carried scale estimate (not in the paper; a running mean of the GNSS speeds the update
+   took against the wheels, :func:`jaxfuse.physics.speed_scale_update`).
 2. The R motion steps (``eq:pred_ctra``) chain from the carried state
    (:func:`jaxfuse.physics.rollout`).
 3. MeasurementNet and the classifier read the epoch; FusionNet reads R_n, the last m
@@ -78,6 +80,9 @@ class FilterCarry(NamedTuple):
       yaw_rate_bias: ``[]`` rad/s, the gyro bias estimate taken off the control's yaw
         rate (:func:`jaxfuse.physics.yaw_rate_bias_update`).
       bias_age_s: ``[]`` seconds the bias estimate has learnt (:func:`bias_clock`).
+      speed_scale: ``[]`` the chassis speed's scale estimate, multiplied into the control
+        speed (:func:`jaxfuse.physics.speed_scale_update`; 1: none).
+      scale_evidence_s: ``[]`` the seconds of GNSS speed that estimate rests on.
     """
 
     state: chex.Array
@@ -89,6 +94,8 @@ class FilterCarry(NamedTuple):
     unaided_s: chex.Array
     yaw_rate_bias: chex.Array
     bias_age_s: chex.Array
+    speed_scale: chex.Array
+    scale_evidence_s: chex.Array
 
 
 class FilterOutputs(NamedTuple):
@@ -136,7 +143,9 @@ def init_params(model: FusionModel, rng: chex.PRNGKey) -> chex.ArrayTree:
 def init_carry(model: FusionModel, initial_state: chex.Array,
                unaided_s: chex.Array | float = 0.0,
                yaw_rate_bias: chex.Array | float = 0.0,
-               bias_age_s: chex.Array | float = 0.0) -> FilterCarry:
+               bias_age_s: chex.Array | float = 0.0,
+               speed_scale: chex.Array | float = 1.0,
+               scale_evidence_s: chex.Array | float = 0.0) -> FilterCarry:
     """The carry of a filter starting at ``initial_state`` ``[..., 4]`` (zeros elsewhere).
 
     ``unaided_s`` ``[...]``: how long that state has been dead-reckoned. 0 says the start
@@ -144,7 +153,9 @@ def init_carry(model: FusionModel, initial_state: chex.Array,
     from one GNSS fix is metres off and should pass a few seconds (training pairs 7 s with
     a 2 m error); one known to be stale passes its age. ``yaw_rate_bias`` ``[...]``
     (rad/s): the gyro bias estimate to start from, e.g. the last drive's final carry's,
-    and ``bias_age_s`` how long it has learnt (its ``bias_age_s``; 0: the bias is unknown)."""
+    and ``bias_age_s`` how long it has learnt (its ``bias_age_s``; 0: the bias is unknown).
+    ``speed_scale`` ``[...]``: the chassis speed's scale estimate to start from (1: none),
+    resting on ``scale_evidence_s`` seconds of GNSS speed (0: unknown)."""
     batch = initial_state.shape[:-1]
     return FilterCarry(
         state=jnp.asarray(initial_state, jnp.float32),
@@ -156,6 +167,8 @@ def init_carry(model: FusionModel, initial_state: chex.Array,
         unaided_s=jnp.broadcast_to(jnp.asarray(unaided_s, jnp.float32), batch),
         yaw_rate_bias=jnp.broadcast_to(jnp.asarray(yaw_rate_bias, jnp.float32), batch),
         bias_age_s=jnp.broadcast_to(jnp.asarray(bias_age_s, jnp.float32), batch),
+        speed_scale=jnp.broadcast_to(jnp.asarray(speed_scale, jnp.float32), batch),
+        scale_evidence_s=jnp.broadcast_to(jnp.asarray(scale_evidence_s, jnp.float32), batch),
     )
 
 
@@ -173,6 +186,15 @@ def unaided_clock(unaided_s: chex.Array, position_gain: chex.Array) -> chex.Arra
     return unaided_s * (1.0 - jax.lax.stop_gradient(jnp.mean(position_gain)))
 
 
+def bias_clock(bias_age_s: chex.Array, cycle_s: chex.Array, heading_measured: chex.Array,
+               speed: chex.Array) -> chex.Array:
+    """How long the gyro bias estimate has learnt, after one cycle (s): it grows by the
+    cycle's seconds where the estimate got evidence, a heading measurement or a standstill
+    (:func:`jaxfuse.physics.yaw_rate_bias_update`); ``speed`` ``[R]`` the chassis'."""
+    informative = heading_measured | physics.at_standstill(speed)
+    return bias_age_s + jnp.where(informative, cycle_s, 0.0)
+
+
 # Recovery when lost (not in the paper). After a long outage the dead-reckoned state can
 # be far from the road; every fix then looks like a wild one, and a filter that has
 # learned to refuse wild fixes refuses them all and never comes back. Fixes that have
@@ -183,15 +205,6 @@ def unaided_clock(unaided_s: chex.Array, position_gain: chex.Array) -> chex.Arra
 # epochs), for the position (m) and the heading (rad).
 RECOVERY_S = 5.0
 RECOVERY_POSITION = (20.0, 5.0)
-def bias_clock(bias_age_s: chex.Array, cycle_s: chex.Array, heading_measured: chex.Array,
-               speed: chex.Array) -> chex.Array:
-    """How long the gyro bias estimate has learnt, after one cycle (s): it grows by the
-    cycle's seconds where the estimate got evidence, a heading measurement or a standstill
-    (:func:`jaxfuse.physics.yaw_rate_bias_update`); ``speed`` ``[R]`` the chassis'."""
-    informative = heading_measured | physics.at_standstill(speed)
-    return bias_age_s + jnp.where(informative, cycle_s, 0.0)
-
-
 RECOVERY_HEADING = (0.3, 0.1)
 _REFUSED_GAIN = 0.5  # a gain below this applies less than half of the innovation
 
@@ -292,7 +305,8 @@ def _update(
     deterministic = dropout_rng is None
     frames, gnss = inputs.frames, inputs.gnss
     u = schema.control_from_frames(frames)
-    u_hat = physics.without_yaw_rate_bias(u + features.delta_u, carry.yaw_rate_bias)  # eq:apply_res
+    u_hat = physics.without_yaw_rate_bias(  # eq:apply_res
+        physics.with_speed_scale(u, carry.speed_scale) + features.delta_u, carry.yaw_rate_bias)
     predicted = physics.rollout(carry.state, u_hat, frames.dt)
     x_pred = predicted[-1]
 
@@ -340,6 +354,10 @@ def _update(
     x_upd = x_upd.at[2].set(physics.speed_near_chassis(x_upd[2], u_hat[-1, 0]))
     gain = jnp.where(observed, jnp.where(reset, 1.0, w), 0.0)
 
+    scale, evidence = physics.speed_scale_update(
+        carry.speed_scale, carry.scale_evidence_s, jnp.where(from_gnss[2], gnss.z[2], jnp.nan),
+        jax.lax.stop_gradient(gain[2]), u[:, 0], frames.dt, gnss.latency)
+
     def hold(new, old):
         return jax.tree.map(lambda n, o_: jnp.where(available, n, o_), new, old)
 
@@ -358,6 +376,8 @@ def _update(
             carry.yaw_rate_bias, jax.lax.stop_gradient(jnp.where(reset_psi, 0.0, gain[3] * r[3])),
             u[:, 2], u[:, 0], frames.dt),
         bias_age_s=bias_clock(carry.bias_age_s, cycle_s, from_gnss[3], u[:, 0]),
+        speed_scale=scale,
+        scale_evidence_s=evidence,
     )
     measurement = jnp.where(observed, z, jnp.nan)
     return next_carry, FilterOutputs(predicted, x_upd, logits, gain, measurement)

@@ -13,7 +13,9 @@ Equation labels refer to ``paper.tex``:
 * ``eq:fuse`` -> :func:`gated_update`.
 
 Not in the paper: :func:`yaw_rate_bias_update`, the gyro bias estimate both the learned
-filter and the tuned EKF subtract from the control's yaw rate; for the learned filter,
+filter and the tuned EKF subtract from the control's yaw rate, and
+:func:`speed_scale_update`, the wheel-speed scale estimate both multiply into the control's
+speed (:func:`with_speed_scale`); for the learned filter,
 :func:`speed_near_chassis`, the band around the chassis' speed it keeps its speed in, and
 :func:`heading_of_course`, a course fix while reversing read as a heading.
 """
@@ -231,6 +233,59 @@ def heading_of_course(heading_fix: chex.Array, heading: chex.Array,
     backwards = (chassis_speed < -REVERSING_SPEED) & (
         jnp.abs(wrap_angle(heading_fix - heading)) > jnp.pi / 2)
     return jnp.where(backwards, wrap_angle(heading_fix + jnp.pi), heading_fix)
+
+
+# Wheel-speed scale. Position moves with the chassis speed (eq:pred_ctra), whose scale is
+# off by the tyres' loaded radius and wear and the speedometer's calibration, 1-3 % (notes):
+# on a 20 s window at 10 m/s, 2 to 6 m along the track, the largest dead-reckoning error
+# on the simulator's cars. MotionNet sees 0.2 s windows and cannot learn a car's scale;
+# the GNSS speed (Doppler: a few cm/s in open sky) measures it. Both filters estimate it
+# the way the gyro bias is estimated: an average of the ratio of the GNSS speed the update
+# took to the chassis speed, over cycles at speed and with little acceleration (the fix
+# is up to 0.2 s older than the chassis speed it is compared with).
+SPEED_SCALE_TAU_S = 60.0  # s: past a minute of evidence the mean forgets (load, heating)
+SPEED_SCALE_LIMIT = 0.1  # +-10 %: beyond any tyre and speedometer error in the notes
+SPEED_SCALE_PRIOR_S = 0.5  # s of evidence that the scale is 1, so one fix does not set it
+SPEED_SCALE_MIN_SPEED = 3.0  # m/s: below it the quantisation and slip dominate the ratio
+SPEED_SCALE_MAX_CHANGE = 0.2  # m/s over a cycle (1 m/s^2 at 5 Hz): the fix's time is
+# matched to the chassis' within a frame, but the chassis' own CAN delay is not known
+
+
+def speed_scale_update(scale: chex.Array, evidence_s: chex.Array, speed_fix: chex.Array,
+                       weight: chex.Array, speed: chex.Array, dt: chex.Array,
+                       latency: chex.Array) -> tuple[chex.Array, chex.Array]:
+    """The chassis speed's scale estimate and its evidence (s) after one cycle, ``[...]``.
+
+    A weighted running mean of the ratio |speed_fix| / |chassis speed| over the cycles
+    where the chassis speed ``speed`` ``[..., R]`` (m/s) stays above
+    :data:`SPEED_SCALE_MIN_SPEED` and changes by at most :data:`SPEED_SCALE_MAX_CHANGE`
+    and ``speed_fix`` ``[...]`` (m/s, the GNSS speed; NaN: none) is finite. Each such
+    cycle counts ``weight`` ``[...]`` (in [0, 1]: how much of the fix the update took) x
+    its seconds; once ``evidence_s`` reaches :data:`SPEED_SCALE_TAU_S` the mean forgets
+    with that time constant. So a new drive learns its scale from its first fixes and a
+    long one follows it. The ratio is clipped to 1 +- :data:`SPEED_SCALE_LIMIT`, so one
+    wild speed moves the estimate by little."""
+    cycle_s = jnp.sum(dt, axis=-1)
+    wheels = jnp.abs(speed)
+    steady = (jnp.min(wheels, axis=-1) > SPEED_SCALE_MIN_SPEED) & (
+        jnp.max(wheels, axis=-1) - jnp.min(wheels, axis=-1) <= SPEED_SCALE_MAX_CHANGE)
+    usable = steady & jnp.isfinite(speed_fix)
+    # The chassis speed when the fix was measured: the frame whose age at the epoch is
+    # nearest the fix's latency.
+    age = jnp.cumsum(dt[..., ::-1], axis=-1)[..., ::-1] - dt
+    wanted = jnp.nan_to_num(jnp.asarray(latency), nan=0.0)[..., None]
+    at_fix = jnp.argmin(jnp.abs(age - wanted), axis=-1)
+    wheels_at_fix = jnp.take_along_axis(wheels, at_fix[..., None], axis=-1)[..., 0]
+    ratio = jnp.abs(jnp.nan_to_num(speed_fix)) / jnp.maximum(wheels_at_fix, SPEED_SCALE_MIN_SPEED)
+    ratio = jnp.clip(ratio, 1.0 - SPEED_SCALE_LIMIT, 1.0 + SPEED_SCALE_LIMIT)
+    counted = jnp.where(usable, jnp.clip(weight, 0.0, 1.0) * cycle_s, 0.0)
+    blend = counted / (jnp.minimum(evidence_s, SPEED_SCALE_TAU_S) + SPEED_SCALE_PRIOR_S + counted)
+    return scale + blend * (ratio - scale), evidence_s + counted
+
+
+def with_speed_scale(u: chex.Array, scale: chex.Array) -> chex.Array:
+    """Controls ``[..., R, 3]`` with the chassis speed multiplied by ``scale`` ``[...]``."""
+    return u.at[..., 0].multiply(jnp.asarray(scale)[..., None])
 
 
 def without_yaw_rate_bias(u: chex.Array, bias: chex.Array) -> chex.Array:

@@ -571,6 +571,31 @@ def test_gyro_bias_estimate_holds_the_heading_through_an_outage(jitted_run):
     assert errors[0.0] > 0.15 and errors[1.0] < 0.3 * errors[0.0]
 
 
+def test_speed_scale_estimate_holds_the_position_through_an_outage(jitted_run):
+    """Wheels reading 3 % slow, 250 s of fixes, then 50 s without: the tuned EKF learns
+    the scale from the GNSS speeds and the outage's along-track drift (12 m without the
+    estimate) shrinks to a fraction."""
+    drive = synthetic_drive(1500, seed=15)
+    chassis = drive.frames.chassis.copy()
+    chassis[..., schema.CHASSIS_SPEED] /= 1.03
+    chassis[..., schema.CHASSIS_WHEELS] /= 1.03
+    available = drive.gnss.available.copy()
+    available[1250:] = False
+    drive = drive._replace(frames=drive.frames._replace(chassis=chassis),
+                           gnss=drive.gnss._replace(available=available))
+    errors = {}
+    for switch in (0.0, 1.0):
+        params = ekf.tuned_initial_params()._replace(speed_scale=jnp.asarray(switch))
+        final, out = jitted_run(params, ekf.init_carry(params, drive.initial_state),
+                                _cycles(drive))
+        errors[switch] = float(np.linalg.norm(out.updated[-1, :2] - drive.truth[-1, :2]))
+        if switch:
+            assert float(final.speed_scale) == pytest.approx(1.03, abs=0.003)
+        else:
+            assert float(final.speed_scale) == 1.0
+    assert errors[0.0] > 8.0 and errors[1.0] < 0.3 * errors[0.0]
+
+
 @pytest.mark.parametrize("legacy_format", sorted(ekf.LEGACY_FORMATS))
 def test_legacy_params_record_loads_with_defaults(tmp_path, legacy_format):
     from jaxfuse import integrity
@@ -582,7 +607,7 @@ def test_legacy_params_record_loads_with_defaults(tmp_path, legacy_format):
     integrity.write_json_record(path, legacy_format, arrays, {})
     loaded = ekf.load_params(path)
     # As it was fitted: no gyro bias estimate where the record lacks it; the adaptive
-    # noise and the standstill hold on, as tuned.
+    # noise, the standstill hold and the speed scale estimate on, as tuned.
     expected = params._replace(yaw_rate_bias=jnp.asarray(
         0.0 if "yaw_rate_bias" in lacking else 1.0, jnp.float32))
     for a, b in zip(expected, loaded, strict=True):

@@ -86,25 +86,31 @@ def test_exported_scan_and_run_equal_the_in_process_run(model, params, drive, ex
                                **TOLERANCE)
 
 
-def test_exported_carry_says_how_old_its_start_is_and_its_gyro_bias(model, exported, drive):
-    flat = exported.init_carry(drive.initial_state, unaided_s=120.0, yaw_rate_bias=0.003,
-                               bias_age_s=300.0)
-    carry = jf.init_carry(model, drive.initial_state, unaided_s=120.0, yaw_rate_bias=0.003,
-                          bias_age_s=300.0)
+def test_exported_carry_says_how_old_its_start_is_its_gyro_bias_and_speed_scale(
+        model, exported, drive):
+    start = dict(unaided_s=120.0, yaw_rate_bias=0.003, bias_age_s=300.0, speed_scale=1.02,
+                 scale_evidence_s=45.0)
+    flat = exported.init_carry(drive.initial_state, **start)
+    carry = jf.init_carry(model, drive.initial_state, **start)
     np.testing.assert_array_equal(np.asarray(flat), np.asarray(export.pack_carry(carry)))
     named = exported.unpack_carry(flat)
     assert named["unaided_s"] == pytest.approx(120.0)
     assert named["yaw_rate_bias"] == pytest.approx(0.003)
     assert named["bias_age_s"] == pytest.approx(300.0)
+    assert named["speed_scale"] == pytest.approx(1.02)
+    assert named["scale_evidence_s"] == pytest.approx(45.0)
+    # Unsaid, the scale is unknown: 1, not the zeros the rest of the carry starts with.
+    assert exported.unpack_carry(exported.init_carry(drive.initial_state))["speed_scale"] == 1.0
 
 
 def test_a_version_1_export_starts_without_a_gyro_bias_and_refuses_one(exported, drive):
-    """Exports written before the carry held the gyro bias estimate (version 1): a start
-    without one works, a start with one is refused, naming the field."""
+    """Exports written before the carry held the gyro bias and speed scale estimates
+    (version 1): a start without them works, a start with one is refused, naming the
+    field."""
     spec = json.loads(json.dumps(exported.spec))
     carry = spec["arrays"]["carry"]
-    carry["fields"] = [f for f in carry["fields"]
-                       if f["name"] not in ("yaw_rate_bias", "bias_age_s")]
+    carry["fields"] = [f for f in carry["fields"] if f["name"] not in (
+        "yaw_rate_bias", "bias_age_s", "speed_scale", "scale_evidence_s")]
     old = deploy.ExportedFilter(spec, None, None, validate=True, device=exported.device)
     named = old.unpack_carry(old.init_carry(drive.initial_state, unaided_s=7.0))
     np.testing.assert_array_equal(named["state"], np.asarray(drive.initial_state, np.float32))
@@ -113,6 +119,8 @@ def test_a_version_1_export_starts_without_a_gyro_bias_and_refuses_one(exported,
         old.init_carry(drive.initial_state, yaw_rate_bias=0.003)
     with pytest.raises(ValueError, match=r"bias_age_s.*re-export"):
         old.init_carry(drive.initial_state, bias_age_s=60.0)
+    with pytest.raises(ValueError, match=r"speed_scale.*version 2 or older"):
+        old.init_carry(drive.initial_state, speed_scale=1.02)
 
 
 def test_filter_json_gives_shapes_channels_units_r_and_latency(exported_dir, model):

@@ -21,28 +21,34 @@ def test_zero_networks_give_dead_reckoning_and_half_gain(model, zero_params, dri
     """With all-zero parameters delta_u = 0 and o = 0, so the cycle is the plain motion
     model followed by X_upd = X_pred + 0.5 r (eq:fuse by hand); without a fix the chassis
     speed is the speed's measurement. The gyro bias estimate follows the heading
-    corrections."""
+    corrections, the speed scale estimate the GNSS speeds the update took half of."""
     final, out = _run(model, zero_params, drive)
     cycles = schema.drive_cycles(drive)
     u = schema.control_from_frames(cycles.frames)
-    state, bias = jnp.asarray(drive.initial_state), 0.0
+    state, bias, scale, evidence = jnp.asarray(drive.initial_state), 0.0, 1.0, 0.0
     for n in range(cycles.frames.dt.shape[0]):
-        predicted = physics.rollout(state, physics.without_yaw_rate_bias(u[n], bias),
-                                    cycles.frames.dt[n])
+        u_hat = physics.without_yaw_rate_bias(physics.with_speed_scale(u[n], scale), bias)
+        predicted = physics.rollout(state, u_hat, cycles.frames.dt[n])
         np.testing.assert_allclose(out.predicted[n], predicted, atol=1e-4)
         x_pred = predicted[-1]
         if drive.gnss.available[n]:
             r = physics.innovation(drive.gnss.z[n], x_pred)
         else:
-            r = jnp.zeros(4).at[2].set(u[n, -1, 0] - x_pred[2])
+            r = jnp.zeros(4).at[2].set(u_hat[-1, 0] - x_pred[2])
         expected = physics.gated_update(x_pred, jnp.zeros(4), r)
-        expected = expected.at[2].set(physics.speed_near_chassis(expected[2], u[n, -1, 0]))
+        expected = expected.at[2].set(physics.speed_near_chassis(expected[2], u_hat[-1, 0]))
         np.testing.assert_allclose(out.updated[n], expected, atol=1e-4)
         state = out.updated[n]
         bias = physics.yaw_rate_bias_update(bias, 0.5 * r[3], u[n, :, 2], u[n, :, 0],
                                             cycles.frames.dt[n])
+        scale, evidence = physics.speed_scale_update(
+            scale, evidence, drive.gnss.z[n, 2], 0.5, u[n, :, 0], cycles.frames.dt[n],
+            drive.gnss.latency[n])
     assert float(final.yaw_rate_bias) != 0.0
     np.testing.assert_allclose(final.yaw_rate_bias, bias, rtol=1e-4, atol=1e-9)
+    assert float(final.scale_evidence_s) > 0.0 and float(final.speed_scale) != 1.0
+    np.testing.assert_allclose(final.speed_scale, scale, rtol=1e-6)
+    np.testing.assert_allclose(final.scale_evidence_s, evidence, rtol=1e-6)
 
 
 def test_jit_equals_eager(model, params, drive, jitted_run):
@@ -377,12 +383,15 @@ def test_a_single_antennas_fixes_read_as_the_cars_while_reversing(model, zero_pa
     """Reversing, a single antenna reports its unsigned speed and a course that points
     backwards. The filter drops that speed (the chassis stands in) and turns the course:
     with the zero networks, position and heading come out as with fixes of the car's own
-    signed speed and heading."""
+    heading and no speed (a speed would also feed the speed scale estimate)."""
     drive = synthetic_drive(num_cycles=60, seed=15, reversing=True)
     antenna_z = np.asarray(drive.gnss.z).copy()
     antenna_z[:, 2] = np.abs(antenna_z[:, 2])
     antenna_z[:, 3] = physics.wrap_angle(antenna_z[:, 3] + np.pi)
     antenna = drive._replace(gnss=drive.gnss._replace(z=antenna_z))
+    own_z = np.asarray(drive.gnss.z).copy()
+    own_z[:, 2] = np.nan
+    drive = drive._replace(gnss=drive.gnss._replace(z=own_z))
     run = jax.jit(jf.run, static_argnums=0)
     carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
     _, own = run(model, zero_params, carry, schema.drive_cycles(drive))

@@ -116,6 +116,51 @@ def test_yaw_rate_bias_integrates_heading_corrections_to_the_bias(transform):
     assert bias == pytest.approx(true_bias, rel=0.02)
 
 
+@pytest.mark.parametrize("transform", TRANSFORMS.values(), ids=TRANSFORMS.keys())
+def test_speed_scale_learns_a_cars_wheel_scale_from_its_first_gnss_speeds(transform):
+    """Wheels reading 2 % slow and Doppler speeds with 5 cm/s of noise: a running mean
+    from the first fixes, so after 10 s of steady driving the estimate is within 0.2 %,
+    and the evidence counts the seconds the update took."""
+    update = transform(physics.speed_scale_update)
+    rng = np.random.default_rng(0)
+    dt, wheels = np.full(20, 0.01), np.full(20, 10.0 / 1.02)
+    scale, evidence = 1.0, 0.0
+    for _ in range(50):
+        scale, evidence = update(scale, evidence, 10.0 + rng.normal(0, 0.05), 1.0, wheels, dt,
+                                 0.1)
+    assert float(scale) == pytest.approx(1.02, abs=0.002)
+    assert float(evidence) == pytest.approx(10.0, rel=1e-5)
+    np.testing.assert_allclose(physics.with_speed_scale(jnp.ones((2, 20, 3)),
+                                                        jnp.array([1.1, 0.9]))[..., 0],
+                               np.array([[1.1] * 20, [0.9] * 20]), rtol=1e-6)
+
+
+def test_speed_scale_takes_only_steady_driving_and_bounded_ratios():
+    dt, steady = np.full(20, 0.01), np.full(20, 10.0)
+    update = physics.speed_scale_update
+    first = physics.SPEED_SCALE_PRIOR_S
+    # One fix with the prior: blend 0.2 / (prior + 0.2); weight 0 or no fix: nothing.
+    scale, evidence = update(1.0, 0.0, 10.5, 1.0, steady, dt, 0.0)
+    assert float(scale) == pytest.approx(1.0 + 0.05 * 0.2 / (first + 0.2), rel=1e-5)
+    assert float(evidence) == pytest.approx(0.2)
+    for weight, fix in ((0.0, 10.5), (1.0, np.nan)):
+        assert update(1.0, 3.0, fix, weight, steady, dt, 0.0) == (1.0, 3.0)
+    # A wild speed counts as at most SPEED_SCALE_LIMIT off.
+    wild, _ = update(1.0, 0.0, 50.0, 1.0, steady, dt, 0.0)
+    assert float(wild) == pytest.approx(1.0 + physics.SPEED_SCALE_LIMIT * 0.2 / (first + 0.2))
+    # Slow or accelerating cycles are not evidence.
+    assert update(1.0, 0.0, 2.1, 1.0, np.full(20, 2.0), dt, 0.0) == (1.0, 0.0)
+    assert update(1.0, 0.0, 10.5, 1.0, np.linspace(9.0, 11.0, 20), dt, 0.0) == (1.0, 0.0)
+    # A fix 0.15 s old is compared with the wheels 0.15 s ago, not at the epoch.
+    ramp = np.linspace(10.0, 10.19, 20)
+    matched, _ = update(1.0, 0.0, float(ramp[4]), 1.0, ramp, dt, 0.15)
+    assert float(matched) == pytest.approx(1.0, abs=1e-6)
+    # Past SPEED_SCALE_TAU_S of evidence, the mean forgets with that time constant.
+    old, _ = update(1.0, 1e4, 10.5, 1.0, steady, dt, 0.0)
+    assert float(old) == pytest.approx(
+        1.0 + 0.05 * 0.2 / (physics.SPEED_SCALE_TAU_S + first + 0.2), rel=1e-5)
+
+
 def test_yaw_rate_bias_ignores_large_corrections_and_takes_standstills():
     dt, moving, stopped = np.full(20, 0.01), np.full(20, 10.0), np.zeros(20)
     update = physics.yaw_rate_bias_update

@@ -452,6 +452,28 @@ def yaw_rate_bias_update(bias: torch.Tensor, heading_correction: torch.Tensor,
     return bias.clamp(-physics.YAW_BIAS_LIMIT, physics.YAW_BIAS_LIMIT)
 
 
+def speed_scale_update(scale: torch.Tensor, evidence_s: torch.Tensor, speed_fix: torch.Tensor,
+                       weight: torch.Tensor, speed: torch.Tensor, dt: torch.Tensor,
+                       latency: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``physics.speed_scale_update``: ``[...]`` x 4, ``[..., R]`` x 2, ``[...]`` ->
+    (scale, evidence) ``[...]``."""
+    cycle_s = dt.sum(-1)
+    wheels = speed.abs()
+    steady = (wheels.amin(-1) > physics.SPEED_SCALE_MIN_SPEED) & (
+        wheels.amax(-1) - wheels.amin(-1) <= physics.SPEED_SCALE_MAX_CHANGE)
+    usable = steady & torch.isfinite(speed_fix)
+    age = torch.flip(torch.cumsum(torch.flip(dt, [-1]), -1), [-1]) - dt
+    at_fix = (age - torch.nan_to_num(latency, nan=0.0)[..., None]).abs().argmin(-1, keepdim=True)
+    wheels_at_fix = torch.gather(wheels, -1, at_fix)[..., 0]
+    ratio = torch.nan_to_num(speed_fix).abs() / wheels_at_fix.clamp(
+        min=physics.SPEED_SCALE_MIN_SPEED)
+    ratio = ratio.clamp(1.0 - physics.SPEED_SCALE_LIMIT, 1.0 + physics.SPEED_SCALE_LIMIT)
+    counted = torch.where(usable, weight.clamp(0.0, 1.0) * cycle_s, 0.0)
+    blend = counted / (evidence_s.clamp(max=physics.SPEED_SCALE_TAU_S)
+                       + physics.SPEED_SCALE_PRIOR_S + counted)
+    return scale + blend * (ratio - scale), evidence_s + counted
+
+
 def _lost(lost_s: torch.Tensor, offset: torch.Tensor, previous: torch.Tensor,
           gain: torch.Tensor, measured: torch.Tensor, cycle_s: torch.Tensor, limits):
     """One group's recovery clock (``jf._lost``): (reset now ``[...]``, seconds lost
@@ -483,15 +505,19 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     exists, networks, gated update (every cycle; zero innovation where nothing was
     measured), the recovery when lost (:func:`_lost`: fixes refused with a consistent
     innovation for ``jf.RECOVERY_S`` reset x, y or psi to them, gain 1 there), and the
-    clock of unaided time (``jf.unaided_clock``); epochs that are not usable hold both
-    LSTMs and leave the recovery clocks alone.
+    clock of unaided time (``jf.unaided_clock``), the gyro bias and the speed scale
+    estimates; epochs that are not usable hold both LSTMs and leave the recovery clocks
+    alone.
 
     Returns:
       (the next :class:`jaxfuse.filter.FilterCarry`, :class:`jaxfuse.filter.FilterOutputs`).
     """
-    # physics.without_yaw_rate_bias: the gyro bias estimate off omega.
-    u_hat = torch.cat([p.u_hat[..., :2], p.u_hat[..., 2:] - carry.yaw_rate_bias[..., None, None]],
-                      dim=-1)
+    # physics.with_speed_scale and without_yaw_rate_bias: the chassis speed times its scale
+    # estimate (before MotionNet's correction is added), the gyro bias estimate off omega.
+    scaled_speed = p.u[..., :1] * carry.speed_scale[..., None, None] + (
+        p.u_hat[..., :1] - p.u[..., :1])
+    u_hat = torch.cat([scaled_speed, p.u_hat[..., 1:2],
+                       p.u_hat[..., 2:] - carry.yaw_rate_bias[..., None, None]], dim=-1)
     predicted = rollout(carry.state, u_hat, p.dt)
     x_pred = predicted[..., -1, :]
     window = torch.cat([carry.motion_window, p.q], dim=-2)[..., -tm.motion_window :, :]
@@ -539,6 +565,11 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
     def hold(new, old):
         return tuple(torch.where(available, n, o_) for n, o_ in zip(new, old, strict=True))
 
+    scale, evidence = speed_scale_update(
+        carry.speed_scale, carry.scale_evidence_s,
+        torch.where(from_gnss[..., _SPEED], p.z[..., _SPEED], torch.nan),
+        gain[..., _SPEED].detach(), p.u[..., 0], p.dt, p.latency)
+
     next_carry = jf.FilterCarry(
         state=x_upd,
         motion_window=window,
@@ -557,6 +588,8 @@ def recur(tm: TorchFusionModel, carry: jf.FilterCarry, p: Prepared):
         bias_age_s=carry.bias_age_s + torch.where(
             from_gnss[..., _HEADING] | at_standstill(p.u[..., 0]),
             cycle_s, 0.0),
+        speed_scale=scale,
+        scale_evidence_s=evidence,
     )
     measurement = torch.where(observed, z, torch.nan)
     return next_carry, jf.FilterOutputs(predicted, x_upd, logits, gain, measurement)
@@ -580,6 +613,8 @@ def init_carry(tm: TorchFusionModel, initial_state: torch.Tensor) -> jf.FilterCa
         unaided_s=zeros(),
         yaw_rate_bias=zeros(),
         bias_age_s=zeros(),
+        speed_scale=torch.ones(batch, device=state.device),
+        scale_evidence_s=zeros(),
     )
 
 
@@ -588,7 +623,8 @@ def carry_from_jaxfuse(carry: jf.FilterCarry, device: torch.device | str = "cpu"
     """A jaxfuse :class:`jaxfuse.filter.FilterCarry` (jax or numpy arrays) as the
     reference's (torch tensors, the same dtypes), every field: state, motion window, both LSTM
     carries (c, h), the recovery clocks (lost_s, lost_offset), the unaided clock
-    (unaided_s) and the gyro bias estimate and its age (yaw_rate_bias, bias_age_s). A
+    (unaided_s), the gyro bias estimate and its age (yaw_rate_bias, bias_age_s) and the
+    speed scale estimate and its evidence (speed_scale, scale_evidence_s). A
     handed-over filter continues exactly where the other one was, a half-counted recovery
     included."""
     return to_torch(jf.FilterCarry(*carry), device)  # a carry of fewer fields fails

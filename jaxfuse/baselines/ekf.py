@@ -135,6 +135,10 @@ class EkfParams(NamedTuple):
         in which the chassis says the car moves (:func:`jaxfuse.physics.moving_dt`), so a
         car waiting at the lights does not grow its covariance and take the next fixes
         more strongly; 0.0: over every frame (the paper's EKF). A switch, not fitted.
+      speed_scale: ``[]`` 1.0: the chassis speed is multiplied by a scale estimate, a
+        running mean of the accepted GNSS speeds' ratio to it
+        (:func:`jaxfuse.physics.speed_scale_update`, the learned filter's own estimator,
+        carried beside the state); 0.0: none (the paper's EKF). A switch, not fitted.
     """
 
     log_process_std: chex.Array
@@ -154,6 +158,7 @@ class EkfParams(NamedTuple):
     log_adaptive_floor: chex.Array
     yaw_rate_bias: chex.Array
     standstill_hold: chex.Array
+    speed_scale: chex.Array
 
 
 class AdaptiveNoise(NamedTuple):
@@ -173,14 +178,18 @@ class AdaptiveNoise(NamedTuple):
 class EkfCarry(NamedTuple):
     """Mean ``[4]``, covariance ``[4, 4]`` after the last update, per component the
     number of consecutive epochs whose plausible fix the gate rejected ``[4]``, the
-    adaptive noise statistics (:class:`AdaptiveNoise`) and the gyro bias estimate ``[]``
-    (rad/s; stays 0 with ``params.yaw_rate_bias`` off)."""
+    adaptive noise statistics (:class:`AdaptiveNoise`), the gyro bias estimate ``[]``
+    (rad/s; stays 0 with ``params.yaw_rate_bias`` off), and the chassis speed's scale
+    estimate ``[]`` with the seconds of GNSS speed it rests on ``[]`` (stays 1 with
+    ``params.speed_scale`` off)."""
 
     state: chex.Array
     covariance: chex.Array
     rejected: chex.Array
     noise: AdaptiveNoise
     yaw_rate_bias: chex.Array
+    speed_scale: chex.Array
+    scale_evidence_s: chex.Array
 
 
 class EkfOutputs(NamedTuple):
@@ -234,6 +243,7 @@ def paper_params() -> EkfParams:
         log_adaptive_floor=jnp.log(jnp.array([0.1, 0.1, 0.02, 0.002], jnp.float32)),
         yaw_rate_bias=jnp.zeros((), jnp.float32),
         standstill_hold=jnp.zeros((), jnp.float32),
+        speed_scale=jnp.zeros((), jnp.float32),
     )
 
 
@@ -254,6 +264,7 @@ def tuned_initial_params() -> EkfParams:
         adaptive_noise=jnp.ones((), jnp.float32),
         yaw_rate_bias=jnp.ones((), jnp.float32),
         standstill_hold=jnp.ones((), jnp.float32),
+        speed_scale=jnp.ones((), jnp.float32),
     )
 
 
@@ -361,6 +372,8 @@ def init_carry(params: EkfParams, initial_state: chex.Array) -> EkfCarry:
         rejected=jnp.zeros(4, jnp.float32),
         noise=init_noise(params),
         yaw_rate_bias=jnp.zeros((), jnp.float32),
+        speed_scale=jnp.ones((), jnp.float32),
+        scale_evidence_s=jnp.zeros((), jnp.float32),
     )
 
 
@@ -377,7 +390,9 @@ def predict(
     Returns:
       (predicted states ``[R, 4]``, covariance after the last step ``[4, 4]``).
     """
-    u = physics.without_yaw_rate_bias(schema.control_from_frames(frames), carry.yaw_rate_bias)
+    u = physics.without_yaw_rate_bias(
+        physics.with_speed_scale(schema.control_from_frames(frames), carry.speed_scale),
+        carry.yaw_rate_bias)
     predicted = physics.rollout(carry.state, u, frames.dt)
     before = jnp.concatenate([carry.state[None], predicted[:-1]], axis=0)
     jacobians = physics.motion_jacobian(before, u, frames.dt)
@@ -542,7 +557,7 @@ def cycle(
     predicted, cov = predict(params, carry, inputs.frames)
     at_fix = schema.state_at_fix(carry.state, predicted, inputs.frames.dt, inputs.gnss.latency)
     x_measured = jnp.where(params.compensate_latency > 0.5, at_fix, predicted[-1])
-    speed_reference = inputs.frames.chassis[-1, schema.CHASSIS_SPEED]
+    speed_reference = inputs.frames.chassis[-1, schema.CHASSIS_SPEED] * carry.speed_scale
     x, cov, accepted, rejected, noise = update(
         params, predicted[-1], cov, inputs.gnss, gate_softness, x_measured, carry.rejected,
         speed_reference, carry.noise,
@@ -552,7 +567,14 @@ def cycle(
         carry.yaw_rate_bias, physics.wrap_angle(x[3] - predicted[-1, 3]), u[:, 2], u[:, 0],
         inputs.frames.dt)
     bias = jnp.where(params.yaw_rate_bias > 0.5, bias, 0.0)
-    return EkfCarry(x, cov, rejected, noise, bias), EkfOutputs(predicted, x, cov, accepted)
+    scale, evidence = physics.speed_scale_update(
+        carry.speed_scale, carry.scale_evidence_s,
+        jnp.where(accepted[2], inputs.gnss.z[2], jnp.nan), jnp.ones(()), u[:, 0],
+        inputs.frames.dt, inputs.gnss.latency)
+    on = params.speed_scale > 0.5
+    scale, evidence = jnp.where(on, scale, 1.0), jnp.where(on, evidence, 0.0)
+    return (EkfCarry(x, cov, rejected, noise, bias, scale, evidence),
+            EkfOutputs(predicted, x, cov, accepted))
 
 
 def run(
@@ -577,17 +599,19 @@ def run(
                         cycles)
 
 
-FORMAT = "jaxfuse.ekf_params/5"
+FORMAT = "jaxfuse.ekf_params/6"
 ADAPTIVE_FIELDS = ("adaptive_noise", "log_adaptive_epochs", "log_adaptive_prior",
                    "log_adaptive_floor")
-# Older records load with defaults for the fields they lack: version 4 lacked the
+# Older records load with defaults for the fields they lack: version 5 lacked the speed
+# scale switch (on, as tuned: it fits no noise, README); version 4 also the
 # standstill switch (on, as tuned: a record fitted without it scored better with it on the
 # city drives, README); version 3 also the gyro bias switch (off: as it was fitted);
 # version 2 also the adaptive noise fields (the tuned EKF's defaults,
 # :func:`tuned_initial_params`: adaptation on).
-LEGACY_FORMATS = {"jaxfuse.ekf_params/4": ("standstill_hold",),
-                  "jaxfuse.ekf_params/3": ("standstill_hold", "yaw_rate_bias"),
-                  "jaxfuse.ekf_params/2": ("standstill_hold", "yaw_rate_bias",
+LEGACY_FORMATS = {"jaxfuse.ekf_params/5": ("speed_scale",),
+                  "jaxfuse.ekf_params/4": ("speed_scale", "standstill_hold"),
+                  "jaxfuse.ekf_params/3": ("speed_scale", "standstill_hold", "yaw_rate_bias"),
+                  "jaxfuse.ekf_params/2": ("speed_scale", "standstill_hold", "yaw_rate_bias",
                                            *ADAPTIVE_FIELDS)}
 
 
