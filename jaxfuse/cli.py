@@ -44,6 +44,9 @@ WORKDIR = flags.DEFINE_string(
     "workdir", None, "the run's folder: checkpoints, metrics, fitted baselines, report")
 CHECKPOINT = flags.DEFINE_string(
     "checkpoint", None, "a checkpoint folder: WORKDIR/best or WORKDIR/checkpoints")
+PRETRAINED = flags.DEFINE_string(
+    "pretrained", None, "shipped weights (jaxfuse.pretrained: a name such as 'default', or a "
+    "folder pretrained.export wrote) instead of --checkpoint")
 OUT = flags.DEFINE_string("out", None, "where the command writes its result (file or folder)")
 CACHE_DIR = flags.DEFINE_string("cache_dir", "data_cache", "the simulated splits' cache folder")
 JSON = flags.DEFINE_string("json", None, "also write the results here, as JSON")

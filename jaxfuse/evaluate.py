@@ -3,6 +3,8 @@
     python -m jaxfuse.evaluate --checkpoint WORKDIR/best [--config configs/default.py]
         --out DIR [--ekf_params PATH] [--agrobot DIR]
         [--comma2k19 SEGMENT_DIR | --drive LOG_DIR | --logs LOG_DIR[,LOG_DIR...]]
+    python -m jaxfuse.evaluate --pretrained default --ekf_params PATH --agrobot DIR --out DIR
+        [...as above]
 
 Every method (GNSS, EKF (paper), EKF (tuned), Agrobot and the learned filter at 5, 2.5 and
 1 Hz, the last two running the model trained at 5 Hz) runs on the 20 s test set and on the
@@ -42,7 +44,10 @@ segments). The model is built from the config saved with the checkpoint (an expl
 ``--config`` that disagrees is refused); restoring only reads. Tuned-EKF parameters and
 Agrobot weights are read from ``--ekf_params`` and ``--agrobot``, by default from
 ``WORKDIR/baselines`` next to the checkpoint, where the main job fitted them
-(:mod:`jaxfuse.baselines.prepare`).
+(:mod:`jaxfuse.baselines.prepare`). ``--pretrained`` evaluates shipped weights
+(:mod:`jaxfuse.pretrained`) instead; they come without fitted baselines, so both flags are
+then required, and the simulated splits and log windows are cached in the current folder
+(``data_cache``, ``log_cache``).
 """
 
 from __future__ import annotations
@@ -324,23 +329,48 @@ def read_drive_at_model_rate(config, path) -> schema.Drive:
 
 _COMMA2K19 = flags.DEFINE_string("comma2k19", None, "a comma2k19 segment folder to evaluate on")
 _DRIVE = flags.DEFINE_string("drive", None, "a log folder in the open format to evaluate on")
-cli.uses(cli.CONFIG, cli.CHECKPOINT, cli.OUT, cli.EKF_PARAMS, cli.AGROBOT, cli.LOGS,
-         cli.FEATURE_DTYPE)
+cli.uses(cli.CONFIG, cli.CHECKPOINT, cli.PRETRAINED, cli.OUT, cli.EKF_PARAMS, cli.AGROBOT,
+         cli.LOGS, cli.FEATURE_DTYPE)
+
+
+def _model_of(config):
+    """(model, params, workdir) of ``--checkpoint`` or ``--pretrained``; the model is built
+    from the config the weights were trained with, and an explicit ``--config`` must
+    agree with it."""
+    from absl import app
+
+    from jaxfuse import pretrained, training
+
+    if (cli.CHECKPOINT.value is None) == (cli.PRETRAINED.value is None):
+        raise app.UsageError("--checkpoint or --pretrained: give exactly one")
+    if cli.CHECKPOINT.value is not None:
+        checkpoint = Path(cli.CHECKPOINT.value).absolute()
+        model, params = training.restore_params(checkpoint, cli.CONFIG.value, set_aside=False)
+        return model, params, _workdir_of(checkpoint)
+    if cli.EKF_PARAMS.value is None or cli.AGROBOT.value is None:
+        raise app.UsageError("--pretrained: shipped weights come without fitted baselines; "
+                             "pass --ekf_params and --agrobot (a main job's WORKDIR/baselines)")
+    name = cli.PRETRAINED.value
+    if cli.CONFIG.value is not None:
+        differing = training.config_differences(pretrained.model_config(name).to_dict(),
+                                                config.model.to_dict())
+        if differing:
+            raise ValueError(f"--pretrained {name}: trained with another model config; "
+                             f"differing: {', '.join(differing)}")
+    model, params = pretrained.load(name)
+    return model, params, Path(".")
 
 
 def main(argv):
-    """Evaluate ``--checkpoint`` into ``--out`` (see the module doc)."""
+    """Evaluate ``--checkpoint`` (or ``--pretrained``) into ``--out`` (see the module doc)."""
     del argv
     from configs import default
     from jaxfuse import training
 
-    cli.require(cli.CHECKPOINT, cli.OUT)
+    cli.require(cli.OUT)
     config = cli.config_or("default")
     training.check_config(config, default.get_config())
-    checkpoint = Path(cli.CHECKPOINT.value).absolute()
-    workdir = _workdir_of(checkpoint)
-    # The model comes from the checkpoint; an explicit --config must agree with it.
-    model, params = training.restore_params(checkpoint, cli.CONFIG.value, set_aside=False)
+    model, params, workdir = _model_of(config)
     model = model.clone(feature_dtype=cli.value_or(cli.FEATURE_DTYPE, model.feature_dtype))
     baselines_dir = workdir / "baselines"
     ekf_path = Path(cli.value_or(cli.EKF_PARAMS, baselines_dir / EKF_FILE))

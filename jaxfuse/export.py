@@ -55,15 +55,12 @@ VERSION = 3  # 2: the carry gained yaw_rate_bias; 3: speed_scale and scale_evide
 SPEC_FILE = "filter.json"
 FILES = {"step": "step.jaxexport", "scan": "scan.jaxexport"}
 
-_PRETRAINED = flags.DEFINE_string(
-    "pretrained", None, "export shipped weights (jaxfuse.pretrained: a name such as "
-    "'default', or a folder pretrained.export wrote) instead of --checkpoint")
 _R = flags.DEFINE_integer("export_r", 20, "predictions per GNSS update (R) of the export")
 _SCAN_CYCLES = flags.DEFINE_integer(
     "export_scan_cycles", 100, "cycles per call of the exported scan (its fixed N)")
 _PLATFORMS = flags.DEFINE_list(
     "export_platforms", ["cpu"], "platforms the artifacts run on (cpu, cuda, rocm, tpu)")
-cli.uses(cli.CHECKPOINT, cli.OUT, cli.FEATURE_DTYPE)
+cli.uses(cli.CHECKPOINT, cli.PRETRAINED, cli.OUT, cli.FEATURE_DTYPE)
 
 # Units of the frame channels, by schema name.
 _IMU_UNITS = {"ax": "m/s^2", "ay": "m/s^2", "az": "m/s^2",
@@ -328,9 +325,9 @@ def main(argv):
     """Export ``--checkpoint`` (or ``--pretrained``) into ``--out`` (see the module doc)."""
     del argv
     cli.require(cli.OUT)
-    if (cli.CHECKPOINT.value is None) == (_PRETRAINED.value is None):
+    if (cli.CHECKPOINT.value is None) == (cli.PRETRAINED.value is None):
         raise app.UsageError("--checkpoint or --pretrained: give exactly one")
-    model, params, config, source = load_weights(cli.CHECKPOINT.value, _PRETRAINED.value)
+    model, params, config, source = load_weights(cli.CHECKPOINT.value, cli.PRETRAINED.value)
     if cli.FEATURE_DTYPE.value is not None:
         model = model.clone(feature_dtype=cli.FEATURE_DTYPE.value)
         config = ml_collections.ConfigDict(config.to_dict()

@@ -67,6 +67,24 @@ def test_a_missing_required_flag_is_a_usage_error(parse):
         simulate.main([])
 
 
+def test_evaluate_takes_a_checkpoint_or_shipped_weights_with_their_baselines(parse, tmp_path):
+    from jaxfuse import evaluate
+
+    parse(f"--out={tmp_path}")
+    with pytest.raises(app.UsageError, match="--checkpoint or --pretrained"):
+        evaluate.main([])
+    parse(f"--out={tmp_path}", "--pretrained=default", f"--checkpoint={tmp_path}")
+    with pytest.raises(app.UsageError, match="--checkpoint or --pretrained"):
+        evaluate.main([])
+    parse(f"--out={tmp_path}", "--pretrained=default", f"--ekf_params={tmp_path / 'e.json'}")
+    with pytest.raises(app.UsageError, match="--pretrained: .*--ekf_params and --agrobot"):
+        evaluate.main([])
+    parse(f"--out={tmp_path}", "--pretrained=default", f"--ekf_params={tmp_path / 'e.json'}",
+          f"--agrobot={tmp_path}", f"--config={REPO / 'configs' / 'tiny.py'}")
+    with pytest.raises(ValueError, match="--pretrained default: trained with another model"):
+        evaluate.main([])
+
+
 def test_simulate_main_in_process_writes_summary_and_plot(parse, tmp_path, capsys):
     from jaxfuse import simulate
 
