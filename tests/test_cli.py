@@ -77,7 +77,7 @@ def test_evaluate_takes_a_checkpoint_or_shipped_weights_with_their_baselines(par
     with pytest.raises(app.UsageError, match="--checkpoint or --pretrained"):
         evaluate.main([])
     parse(f"--out={tmp_path}", "--pretrained=default", f"--ekf_params={tmp_path / 'e.json'}")
-    with pytest.raises(app.UsageError, match="--pretrained: .*--ekf_params and --agrobot"):
+    with pytest.raises(app.UsageError, match=r"--pretrained: .*--ekf_params and --agrobot"):
         evaluate.main([])
     parse(f"--out={tmp_path}", "--pretrained=default", f"--ekf_params={tmp_path / 'e.json'}",
           f"--agrobot={tmp_path}", f"--config={REPO / 'configs' / 'tiny.py'}")
