@@ -121,9 +121,15 @@ class ExportedFilter:
         elif bias_age_s:
             raise ValueError("bias_age_s: this export carries no bias age; expected 0.0, "
                              "or re-export the model")
+        ranges = {f["name"]: f.get("range") for f in self._carry["fields"]}
         for name, value, unknown in (("speed_scale", speed_scale, 1.0),
                                      ("scale_evidence_s", scale_evidence_s, 0.0)):
             if name in fields:
+                low, high = ranges[name] or (0.0, np.inf)
+                if not low <= value <= high:
+                    raise ValueError(f"{name}: {value} is outside the estimate's range "
+                                     f"[{low}, {high}]; expected e.g. the last drive's "
+                                     f"carry, or {unknown} for none")
                 carry[fields[name][0]] = value
             elif value != unknown:
                 raise ValueError(f"{name}: this export (version 2 or older) carries no speed "

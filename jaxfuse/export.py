@@ -47,7 +47,7 @@ import numpy as np
 from absl import app, flags
 from jax import export as jax_export
 
-from jaxfuse import cli, integrity, nets, pretrained, schema
+from jaxfuse import cli, integrity, nets, physics, pretrained, schema
 from jaxfuse import filter as jf
 
 FORMAT = "jaxfuse.exported_filter"
@@ -120,7 +120,8 @@ def carry_fields(model: nets.FusionModel) -> list[dict]:
             {"name": "yaw_rate_bias", "shape": [], "unit": "rad/s, the gyro bias estimate"},
             {"name": "bias_age_s", "shape": [], "unit": "s the gyro bias estimate has learnt"},
             {"name": "speed_scale", "shape": [],
-             "unit": "the chassis speed's scale estimate (1: none)"},
+             "unit": "the chassis speed's scale estimate (1: none)",
+             "range": [1.0 - physics.SPEED_SCALE_LIMIT, 1.0 + physics.SPEED_SCALE_LIMIT]},
             {"name": "scale_evidence_s", "shape": [],
              "unit": "s of GNSS speed the scale estimate rests on"}]
 

@@ -101,6 +101,9 @@ def test_exported_carry_says_how_old_its_start_is_its_gyro_bias_and_speed_scale(
     assert named["scale_evidence_s"] == pytest.approx(45.0)
     # Unsaid, the scale is unknown: 1, not the zeros the rest of the carry starts with.
     assert exported.unpack_carry(exported.init_carry(drive.initial_state))["speed_scale"] == 1.0
+    for bad in (dict(speed_scale=0.0), dict(speed_scale=1.5), dict(scale_evidence_s=-1.0)):
+        with pytest.raises(ValueError, match=f"{next(iter(bad))}: .* outside"):
+            exported.init_carry(drive.initial_state, **bad)
 
 
 def test_a_version_1_export_starts_without_a_gyro_bias_and_refuses_one(exported, drive):
