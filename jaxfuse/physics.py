@@ -26,6 +26,8 @@ import chex
 import jax
 import jax.numpy as jnp
 
+from jaxfuse import schema
+
 _HEADING = 3
 
 
@@ -271,8 +273,8 @@ def speed_scale_update(scale: chex.Array, evidence_s: chex.Array, speed_fix: che
         jnp.max(wheels, axis=-1) - jnp.min(wheels, axis=-1) <= SPEED_SCALE_MAX_CHANGE)
     usable = steady & jnp.isfinite(speed_fix)
     # The chassis speed when the fix was measured: the frame whose age at the epoch is
-    # nearest the fix's latency.
-    age = jnp.cumsum(dt[..., ::-1], axis=-1)[..., ::-1] - dt
+    # nearest the fix's latency (frame k is read at the state after step k).
+    age = schema.state_ages(dt)[..., 1:]
     wanted = jnp.nan_to_num(jnp.asarray(latency), nan=0.0)[..., None]
     at_fix = jnp.argmin(jnp.abs(age - wanted), axis=-1)
     wheels_at_fix = jnp.take_along_axis(wheels, at_fix[..., None], axis=-1)[..., 0]

@@ -270,6 +270,14 @@ def check_cycles(cycles: Cycles) -> tuple[int, int]:
     return n, r
 
 
+def state_ages(dt: chex.Array) -> chex.Array:
+    """``[..., R + 1]`` how old each of a cycle's states is at its epoch (s): the state it
+    started from, then the state after each of its R steps ``dt`` ``[..., R]``; decreasing
+    to 0."""
+    later = jnp.cumsum(dt[..., ::-1], axis=-1)[..., ::-1]
+    return jnp.concatenate([later, jnp.zeros_like(later[..., :1])], axis=-1)
+
+
 def state_at_fix(
     start: chex.Array, predicted: chex.Array, dt: chex.Array, latency: chex.Array
 ) -> chex.Array:
@@ -288,9 +296,7 @@ def state_at_fix(
       ``[..., 4]``.
     """
     states = jnp.concatenate([start[..., None, :], predicted], axis=-2)  # [..., R + 1, 4]
-    # Age of each state at the epoch: sum of the later steps' dt; decreasing to 0.
-    later = jnp.cumsum(dt[..., ::-1], axis=-1)[..., ::-1]
-    age = jnp.concatenate([later, jnp.zeros_like(later[..., :1])], axis=-1)
+    age = state_ages(dt)
     wanted = jnp.clip(jnp.nan_to_num(latency, nan=0.0), 0.0, age[..., 0])
     # Index i with age[i] >= wanted >= age[i + 1].
     upper = jnp.sum(age[..., 1:] >= wanted[..., None], axis=-1)
