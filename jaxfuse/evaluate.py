@@ -320,11 +320,13 @@ def _workdir_of(checkpoint: Path) -> Path:
 def read_drive_at_model_rate(config, path) -> schema.Drive:
     """An open-format log (:func:`jaxfuse.io.read_drive`) brought to the model's R as
     training on logs reads it (:func:`jaxfuse.io.segments.conform`): a 10 Hz receiver's
-    every other fix, a 1 Hz one's fixes with four empty cycles between."""
+    every other fix, a 1 Hz one's fixes with four empty cycles between, a 4 Hz one's fixes
+    each ending a cycle of R steps."""
     from jaxfuse import io, training_data
     from jaxfuse.io import segments
 
-    return segments.conform(io.read_drive(path), str(path), *training_data.rates(config))
+    rate_hz, r = training_data.rates(config)
+    return segments.conform(io.read_drive(path, (r, r / rate_hz)), str(path), rate_hz, r)
 
 
 _COMMA2K19 = flags.DEFINE_string("comma2k19", None, "a comma2k19 segment folder to evaluate on")

@@ -67,6 +67,39 @@ def test_a_drive_is_read_at_the_models_rate(tmp_path, r, factor):
         assert not np.asarray(read.gnss.available).reshape(-1, factor)[:, :-1].any()
 
 
+@pytest.mark.parametrize("r, dt_scale, keep_every, cycles_per_fix", [
+    (25, 1.0, 1, 1),  # 4 Hz: each fix ends a 0.25 s cycle
+    (50, 1.0, 1, 2),  # 2 Hz: two 0.25 s cycles per fix
+    (25, 0.5, 2, 1),  # 8 Hz at 200 Hz: every other fix ends a 0.25 s cycle
+])
+def test_a_drive_at_any_gnss_rate_gets_the_models_r_with_epochs_at_its_fixes(
+        tmp_path, r, dt_scale, keep_every, cycles_per_fix):
+    """A receiver at a rate the model's 5 Hz is no whole multiple or fraction of: R = 20
+    steps per cycle of 0.25 s (dt 12.5 ms), fixes read at their own times, as written."""
+    from configs import tiny
+    from conftest import synthetic_drive
+    from jaxfuse import io, schema
+
+    drive = synthetic_drive(num_cycles=16, r=r, seed=4)
+    drive = drive._replace(frames=drive.frames._replace(dt=drive.frames.dt * dt_scale))
+    folder = io.write_drive(drive, tmp_path / "log")
+    read = evaluate.read_drive_at_model_rate(tiny.get_config(), folder)
+    assert schema.predictions_per_update(read) == 20
+    np.testing.assert_allclose(np.median(read.frames.dt), 0.0125, rtol=1e-4)
+    written_times = io.read_log(folder).info.epoch_times  # on its own grid, as written
+    times = io.read_log(folder, (20, 0.2)).info.epoch_times
+    at_fix = np.isin(np.round(times, 6), np.round(written_times, 6))
+    fix_epochs = np.flatnonzero(at_fix)
+    assert np.all(np.diff(fix_epochs) == cycles_per_fix)  # m - 1 empty cycles between
+    assert not np.asarray(read.gnss.available)[~at_fix].any()
+    rows = np.searchsorted(np.round(written_times, 6), np.round(times[at_fix], 6))
+    assert np.all(np.diff(rows) == keep_every) and rows.size >= 16 // keep_every - 1
+    np.testing.assert_allclose(np.asarray(read.gnss.z)[at_fix],
+                               np.asarray(drive.gnss.z)[rows], rtol=1e-6)
+    yaw_rate = np.asarray(read.frames.imu)[:, 5]  # the written yaw rate is smooth: cos(t)
+    assert np.abs(np.diff(yaw_rate)).max() < 5e-3
+
+
 def test_main_job_trains_evaluates_and_writes_the_report(main_job):
     workdir, stdout = main_job
     report = workdir / "report"

@@ -3,7 +3,16 @@
 import numpy as np
 import pytest
 
-from jaxfuse.io.resample import GAP_TOLERANCE, estimate_latency, fix_rms, gap_periods, make_grid
+from jaxfuse.io.resample import (
+    CYCLE_FACTOR_LIMIT,
+    GAP_TOLERANCE,
+    estimate_latency,
+    fix_rms,
+    gap_periods,
+    make_grid,
+    model_cycle,
+    thin_fixes,
+)
 
 
 def test_gap_periods_round_half_up_with_a_tolerance():
@@ -38,3 +47,25 @@ def test_latency_estimate_recovers_a_known_delay():
     rms = fix_rms(fix_t, fixes, t, truth, [0.0, delay])
     assert rms[0] == pytest.approx(4 * delay, rel=0.01) and rms[1] < 1e-3
     assert np.isnan(estimate_latency(fix_t + 100.0, fixes, t, truth))  # no overlap
+
+
+@pytest.mark.parametrize("rate_hz, expected", [
+    (1.0, (1, 5)), (2.5, (1, 2)), (5.0, (1, 1)), (10.0, (2, 1)), (20.0, (4, 1)),  # exact
+    (2.0, (1, 2)), (4.0, (1, 1)), (8.0, (2, 1)), (6.0, (1, 1)), (12.0, (2, 1)),
+])
+def test_model_cycle_is_exact_for_whole_ratios_and_near_for_others(rate_hz, expected):
+    assert model_cycle(1.0 / rate_hz, 0.2) == expected
+
+
+def test_model_cycle_is_always_within_the_limit_of_the_models():
+    for rate_hz in np.geomspace(0.2, 50.0, 400):
+        k, m = model_cycle(1.0 / rate_hz, 0.2)
+        factor = k / m / rate_hz / 0.2
+        assert 1.0 / CYCLE_FACTOR_LIMIT - 1e-9 <= factor <= CYCLE_FACTOR_LIMIT + 1e-9, rate_hz
+
+
+def test_thin_fixes_keeps_every_kth_and_restarts_after_an_outage():
+    times = np.concatenate([np.arange(10) * 0.125, 2.0 + np.arange(6) * 0.125])
+    kept = thin_fixes(times, 2, 0.125)
+    np.testing.assert_array_equal(kept, [0, 2, 4, 6, 8, 10, 12, 14])
+    np.testing.assert_array_equal(thin_fixes(times, 1, 0.125), np.arange(times.size))

@@ -99,6 +99,10 @@ def test_a_log_at_another_gnss_rate_is_resampled_exactly_or_refused():
     np.testing.assert_array_equal(schema.decimate_gnss(conformed, 5).gnss.z, one_hz.gnss.z)
     with pytest.raises(ValueError, match="R = 20"):
         seg.conform(synthetic_drive(20, r=30), "slow", RATE_HZ, R)
+    fast = synthetic_drive(20)
+    fast = fast._replace(frames=fast.frames._replace(dt=fast.frames.dt * 0.5))
+    with pytest.raises(ValueError, match=r"fast: cycles of 0\.1 s .* 1\.42 times"):
+        seg.conform(fast, "fast", RATE_HZ, R)  # R = 20 steps, but of 5 ms
 
 
 def test_a_log_is_read_once_then_served_from_its_cache(log_root, tmp_path, monkeypatch):

@@ -67,6 +67,14 @@ epochs at the GNSS rows' times, ``rate_hz`` predictions between them (a gap of 1
 periods, give or take float noise, is always two cycles, see
 :func:`jaxfuse.io.resample.gap_periods`), IMU, chassis and truth interpolated.
 
+Read for a model (``read_log(path, cycle)``, as ``evaluate --drive`` and ``train.py
+--logs`` do), a GNSS rate that is neither a whole multiple nor a whole fraction of the
+model's cycle (a 4 Hz or 8 Hz receiver for a 5 Hz model) gets cycles of every k-th fix or
+of 1/m of a fix period, within a factor sqrt(2) of the model's
+(:func:`jaxfuse.io.resample.model_cycle`), each split into the model's R steps: dt follows
+the cycle (12.5 ms for 4 Hz), as it follows a receiver whose fix times jitter. A log on a
+grid of its own whose R the model's cannot be brought to exactly is resampled so too.
+
 Validation. The reader refuses, with a ValueError (FileNotFoundError for a missing file,
 ImportError for a Parquet file without pyarrow) naming the file, the column and row, what
 was expected and what was found:
@@ -117,8 +125,10 @@ from jaxfuse.io.resample import (
     fill_missing,
     fix_rms,
     make_grid,
+    model_cycle,
     resample,
     resample_truth,
+    thin_fixes,
 )
 from jaxfuse.schema import (
     CHASSIS_ACCEL_FORWARD,
@@ -715,11 +725,44 @@ def _aligned_grid(meta: LogMeta, imu_t, chassis_t, gnss_t) -> Grid | None:
     return Grid(imu_t, meta.t_initial, epoch_times, fix_index, r)
 
 
-def read_log(path: str | os.PathLike) -> LogDrive:
+def _whole_ratio(r: int, r_model: int) -> bool:
+    """Whether R = ``r`` steps per cycle are brought to ``r_model`` exactly (one divides
+    the other: :func:`jaxfuse.io.segments.conform`)."""
+    return r % r_model == 0 or r_model % r == 0
+
+
+def _model_grid(fix_t, t_lo: float, t_hi: float, rate_hz: float,
+                cycle: tuple[int, float] | None) -> tuple[Grid, float]:
+    """The resampled grid and its rate (Hz): at ``rate_hz``, unless the fix period there
+    gives a number of steps per cycle that neither divides nor is divided by the model's R
+    (a 4 Hz or 8 Hz receiver for a 5 Hz model). Then the cycle is every k-th fix or 1/m of
+    a fix period (:func:`jaxfuse.io.resample.model_cycle`), still with epochs at the fixes'
+    own times, and R steps split each cycle: a 4 Hz receiver's 0.25 s cycles have 12.5 ms
+    steps (dt is data, as for a receiver whose fix times jitter)."""
+    fix_t = np.asarray(fix_t, np.float64)
+    if cycle is None or fix_t.size < 2:
+        return make_grid(fix_t, t_lo, t_hi, rate_hz=rate_hz), rate_hz
+    r_model, cycle_s = cycle
+    period = float(np.median(np.diff(fix_t)))
+    if _whole_ratio(max(1, round(period * rate_hz)), r_model):
+        return make_grid(fix_t, t_lo, t_hi, rate_hz=rate_hz), rate_hz
+    keep_every, cycles_per_fix = model_cycle(period, cycle_s)
+    length = period * keep_every / cycles_per_fix
+    kept = thin_fixes(fix_t, keep_every, period)
+    grid = make_grid(fix_t[kept], t_lo, t_hi, rate_hz=r_model / length, period=length)
+    fix_index = np.where(grid.fix_index >= 0, kept[np.maximum(grid.fix_index, 0)], -1)
+    return grid._replace(fix_index=fix_index), r_model / length
+
+
+def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) -> LogDrive:
     """Read and validate a log directory (see the module docstring).
 
     Args:
       path: the log directory.
+      cycle: (R, seconds): the model's steps per cycle and cycle length. A log whose GNSS
+        period, at its ``rate_hz``, spans a number of steps that R neither divides nor is
+        divided by gets R steps per cycle of k fix periods or 1/m of one
+        (:func:`_model_grid`); None: ``rate_hz`` whatever the period.
 
     Returns:
       :class:`LogDrive`: the drive, on the log's own grid or resampled onto a ``rate_hz``
@@ -751,12 +794,14 @@ def read_log(path: str | os.PathLike) -> LogDrive:
                                                       truth)
 
     grid = _aligned_grid(meta, imu["t"], chassis["t"], gnss["t"])
+    if grid is not None and cycle is not None and not _whole_ratio(grid.predictions_per_update,
+                                                                   cycle[0]):
+        grid = None  # on a grid of its own, but one the model's R cannot be brought to
     if grid is None:
         streams = [imu["t"], chassis["t"]] + ([truth["t"]] if truth is not None else [])
         t_lo = max(t[0] for t in streams)
         t_hi = min(t[-1] for t in streams)
-        grid = make_grid(gnss["t"], t_lo, t_hi, rate_hz=meta.rate_hz)
-        grid_rate = meta.rate_hz
+        grid, grid_rate = _model_grid(gnss["t"], t_lo, t_hi, meta.rate_hz, cycle)
     else:  # the log's own grid: its own rate
         grid_rate = 1.0 / float(np.median(np.diff(np.concatenate([[grid.initial_time],
                                                                   grid.step_times]))))
@@ -817,9 +862,9 @@ def read_log(path: str | os.PathLike) -> LogDrive:
     return LogDrive(drive, info)
 
 
-def read_drive(path: str | os.PathLike) -> Drive:
+def read_drive(path: str | os.PathLike, cycle: tuple[int, float] | None = None) -> Drive:
     """:func:`read_log`'s drive (see it and the module docstring)."""
-    return read_log(path).drive
+    return read_log(path, cycle).drive
 
 
 def derive_missing_chassis(imu: np.ndarray, chassis: np.ndarray, source: str) -> np.ndarray:

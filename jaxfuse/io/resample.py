@@ -28,6 +28,7 @@ and the truth interpolated at (fix time - s). Both readers use it.
 
 from __future__ import annotations
 
+import math
 import warnings
 from typing import NamedTuple
 
@@ -158,6 +159,50 @@ def make_grid(
         fix_index=slot_fix[first : last + 1],
         predictions_per_update=r,
     )
+
+
+# The most a cycle may differ from the model's, as a factor either way (see model_cycle).
+CYCLE_FACTOR_LIMIT = 1.42
+_WHOLE_TOLERANCE = 0.01  # relative: a period ratio this close to an integer is it
+
+
+def model_cycle(period: float, cycle_s: float) -> tuple[int, int]:
+    """How fixes every ``period`` s meet a model whose cycle is ``cycle_s``: (k, m), a cycle
+    of k fix periods (every k-th fix kept) or of 1/m of one (m - 1 cycles with no message
+    between fixes). A period that is a whole fraction or multiple of the cycle gets it
+    exactly (10 Hz for 0.2 s: (2, 1); 1 Hz: (1, 5)). Any other gets the cycle within
+    :data:`CYCLE_FACTOR_LIMIT` of ``cycle_s`` that keeps the most fixes, or for a receiver
+    slower than the model the one with the fewest steps between them (4 Hz: (1, 1), 0.25
+    s; 8 Hz: (2, 1), 0.25 s; 2 Hz: (1, 2), 0.25 s; 6 Hz: (1, 1), 0.167 s): a cycle of
+    length L within a factor sqrt(2) of ``cycle_s`` always exists."""
+    if not (period > 0 and cycle_s > 0):
+        raise ValueError(f"period, cycle_s: expected > 0, got {period}, {cycle_s}")
+    fixes_per_cycle = cycle_s / period
+    if fixes_per_cycle >= 1.0:
+        k = round(fixes_per_cycle)
+        if abs(fixes_per_cycle - k) > _WHOLE_TOLERANCE * fixes_per_cycle:
+            k = math.ceil(fixes_per_cycle / CYCLE_FACTOR_LIMIT)
+        return k, 1
+    cycles_per_fix = 1.0 / fixes_per_cycle
+    m = round(cycles_per_fix)
+    if abs(cycles_per_fix - m) > _WHOLE_TOLERANCE * cycles_per_fix:
+        m = math.ceil(cycles_per_fix / CYCLE_FACTOR_LIMIT)
+    return 1, m
+
+
+def thin_fixes(fix_times, keep_every: int, period: float) -> np.ndarray:
+    """Indices of the fixes kept when only every ``keep_every``-th is wanted: a fix is kept
+    once it lies at least ``keep_every - 1/2`` periods after the last one kept, so an
+    outage restarts the count at the next fix. ``[K]`` int64."""
+    fix_times = np.asarray(fix_times, np.float64)
+    if keep_every <= 1:
+        return np.arange(fix_times.size)
+    kept, last = [], -np.inf
+    for i, t in enumerate(fix_times):
+        if t - last >= (keep_every - 0.5) * period * (1.0 - GAP_TOLERANCE):
+            kept.append(i)
+            last = t
+    return np.asarray(kept, np.int64)
 
 
 def gap_periods(gaps, period: float) -> np.ndarray:

@@ -43,14 +43,13 @@ from typing import NamedTuple
 import numpy as np
 
 from jaxfuse import batching, integrity, schema
-from jaxfuse.io import comma2k19, logformat
+from jaxfuse.io import comma2k19, logformat, resample
 
 CACHE_FORMAT = "jaxfuse-log-cache-v1"
 _MANIFEST = "manifest.json"
 _READER_ROOT = Path(__file__).resolve().parents[1]  # jaxfuse/
 # The readers' own source: a change to any of them invalidates cached drives.
 _READER_SOURCES = ("io/*.py", "schema.py")
-_RATE_TOLERANCE = 0.02  # relative: a log's prediction rate this close to the model's is it
 
 
 class DriveSource(NamedTuple):
@@ -157,45 +156,57 @@ def source_key(source: DriveSource, rate_hz: float, predictions_per_update: int)
 
 def conform(drive: schema.Drive, name: str, rate_hz: float,
             predictions_per_update: int) -> schema.Drive:
-    """A drive at the model's prediction rate and R, or a clear refusal.
+    """A drive with the model's R steps per cycle and cycles near the model's, or a clear
+    refusal.
 
-    A GNSS rate that is a whole multiple of the model's (R a divisor of the model's R) is
+    A GNSS rate that is a whole multiple of the model's (R a divisor of the drive's R) is
     brought down exactly by keeping every k-th epoch (:func:`jaxfuse.schema.decimate_gnss`);
     one that is a whole fraction of it (a 1 Hz receiver for a 5 Hz model) is brought onto
     the model's R exactly, each fix in its own cycle and the cycles between with no
-    message (:func:`jaxfuse.schema.expand_epochs`, as the simulator writes its 1 Hz phone);
-    any other rate, and another prediction rate, is refused.
+    message (:func:`jaxfuse.schema.expand_epochs`, as the simulator writes its 1 Hz phone).
+    Other rates come from the readers with R steps per cycle already (a 4 Hz receiver's
+    0.25 s cycles, :func:`jaxfuse.io.logformat.read_log`'s ``cycle``). The cycles must
+    then lie within :data:`jaxfuse.io.resample.CYCLE_FACTOR_LIMIT` of the model's
+    (R / ``rate_hz``): the steps' dt is data, but not an arbitrary one.
 
     Raises:
-      ValueError: naming the drive, its rates and the model's R.
+      ValueError: naming the drive, its R and cycle, and the model's R and cycle.
     """
-    dt = np.asarray(drive.frames.dt, np.float64)
-    log_rate = 1.0 / float(np.median(dt))
-    if abs(log_rate / rate_hz - 1.0) > _RATE_TOLERANCE:
-        raise ValueError(
-            f"{name}: predictions at {log_rate:.4g} Hz; the model predicts at {rate_hz:.4g} "
-            f"Hz (meta.json's rate_hz resamples a log onto another grid)")
+    model_cycle_s = predictions_per_update / rate_hz
     r = schema.predictions_per_update(drive)
     if r == predictions_per_update:
-        return drive
-    if r % predictions_per_update == 0:
-        return schema.expand_epochs(drive, r // predictions_per_update)
-    if predictions_per_update % r:
-        model_hz = rate_hz / predictions_per_update
+        pass
+    elif r % predictions_per_update == 0:
+        drive = schema.expand_epochs(drive, r // predictions_per_update)
+    elif predictions_per_update % r == 0:
+        factor = predictions_per_update // r
+        drive = schema.decimate_gnss(schema.trim_epochs(drive, factor), factor)
+    else:
         raise ValueError(
-            f"{name}: GNSS every {r} prediction steps ({rate_hz / r:.4g} Hz); the model "
-            f"updates every R = {predictions_per_update} steps ({model_hz:.4g} Hz), and only "
-            f"a rate that is a whole multiple or a whole fraction of that is resampled "
-            f"(exactly: every k-th fix kept, or k - 1 cycles with no message between fixes)")
-    factor = predictions_per_update // r
-    return schema.decimate_gnss(schema.trim_epochs(drive, factor), factor)
+            f"{name}: GNSS every {r} prediction steps; the model updates every R = "
+            f"{predictions_per_update} steps, and a drive in memory is only brought to it "
+            f"exactly (every k-th fix kept, or k - 1 cycles with no message between fixes); "
+            f"read the log with the model's cycle (jaxfuse.io.read_drive(path, cycle)) to "
+            f"resample it")
+    dt = np.asarray(drive.frames.dt, np.float64)
+    cycle_s = float(np.median(dt.reshape(-1, predictions_per_update).sum(axis=1)))
+    factor = cycle_s / model_cycle_s
+    if not 1.0 / resample.CYCLE_FACTOR_LIMIT <= factor <= resample.CYCLE_FACTOR_LIMIT:
+        raise ValueError(
+            f"{name}: cycles of {cycle_s:.4g} s (R = {predictions_per_update} steps at "
+            f"{predictions_per_update / cycle_s:.4g} Hz); the model's are {model_cycle_s:.4g} "
+            f"s (R = {predictions_per_update} at {rate_hz:.4g} Hz), and cycles more than "
+            f"{resample.CYCLE_FACTOR_LIMIT} times longer or shorter are refused (meta.json's "
+            f"rate_hz sets the prediction rate of a log that is resampled)")
+    return drive
 
 
 def read_source(source: DriveSource, rate_hz: float, predictions_per_update: int
                 ) -> schema.Drive:
     """Read one drive with its reader and :func:`conform` it."""
     if source.kind == "log":
-        drive = logformat.read_log(source.paths[0]).drive
+        drive = logformat.read_log(
+            source.paths[0], (predictions_per_update, predictions_per_update / rate_hz)).drive
     else:
         native_r = round(rate_hz / comma2k19.NATIVE_GNSS_RATE_HZ)
         if predictions_per_update % native_r:
