@@ -220,15 +220,17 @@ def evaluate(model, params, ekf_params_path: Path, agrobot_dir: Path,
 
 
 def write_report(all_metrics, all_results, out_dir: Path, trip_name: str | None = "trip",
-                 by_receiver: dict | None = None, held_out: str | None = None):
+                 by_receiver: dict | None = None, held_out: str | None = None,
+                 preface: str = ""):
     """table.md, metrics.json and the figures into ``out_dir``; returns the table.
 
     ``by_receiver`` (``{profile: {method: Metrics}}`` on the test split) adds a table and
-    ``metrics.json``'s ``test_by_receiver``; ``held_out`` names the zero-shot profile."""
+    ``metrics.json``'s ``test_by_receiver``; ``held_out`` names the zero-shot profile;
+    ``preface`` is a paragraph put before the tables."""
     from jaxfuse import plots  # matplotlib only when writing a report
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    table = format_report(all_metrics)
+    table = preface + format_report(all_metrics)
     as_json = {s: {k: metrics_dict(m) for k, m in ms.items()} for s, ms in all_metrics.items()}
     if by_receiver:
         table += "\n" + format_groups(
@@ -294,10 +296,27 @@ def evaluate_real_drive(config, model, params, drive: schema.Drive, name: str, o
     r = schema.predictions_per_update(drive)
     data = {name: whole, f"{name}_20s": schema.split_windows(drive, window - window % r)}
     all_metrics, all_results = evaluate(model, params, ekf_params_path, agrobot_dir, data)
-    table = write_report(all_metrics, all_results, Path(out_dir), trip_name=name)
+    table = write_report(all_metrics, all_results, Path(out_dir), trip_name=name,
+                         preface=cycle_note(drive))
     print(table)
     print(f"Report written to {out_dir} in {time.perf_counter() - start:.0f} s.")
     return all_metrics
+
+
+def cycle_note(drive: schema.Drive) -> str:
+    """What the rows' rates mean on ``drive`` (no batch axis): "@ 5 Hz" is the model's
+    every cycle, and a drive read from another receiver rate has cycles of its own
+    (:func:`read_drive_at_model_rate`)."""
+    r = schema.predictions_per_update(drive)
+    cycle_s = float(np.median(np.asarray(drive.frames.dt, np.float64).reshape(-1, r).sum(-1)))
+    fixes = np.asarray(drive.gnss.available)
+    fix_hz = fixes.sum() / max(float(np.sum(drive.frames.dt)), 1e-9)
+    rows = ", ".join(f"{METHOD_LABELS[k]} every {f * cycle_s:.3g} s"
+                     for k, f in RATE_FACTORS.items())
+    return (f"Drive: cycles of {cycle_s:.4g} s (R = {r} steps), {fix_hz:.3g} fixes per "
+            f"second available. The learned filter's rows, named for 0.2 s cycles, take "
+            f"a fix every {', '.join(map(str, RATE_FACTORS.values()))} cycles: here "
+            f"{rows}.\n\n")
 
 
 def evaluate_logs(model, params, segments: schema.Drive, out_dir: Path,

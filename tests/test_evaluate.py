@@ -151,3 +151,13 @@ def test_comma2k19_report_from_the_trained_checkpoint(main_job, tmp_path):
     assert whole["ekf_tuned"]["position_rmse_m"] < whole["gnss"]["position_rmse_m"] < 5.0
     assert all(np.isfinite(row["position_rmse_m"]) for row in whole.values())
     assert (out / "trip.png").stat().st_size > 10_000
+
+
+def test_a_drive_report_says_what_its_cycles_make_of_the_rates():
+    from conftest import synthetic_drive
+
+    drive = synthetic_drive(10)
+    drive = drive._replace(frames=drive.frames._replace(dt=drive.frames.dt * 1.25))  # 4 Hz
+    note = evaluate.cycle_note(drive)
+    assert note.startswith("Drive: cycles of 0.25 s (R = 20 steps)")
+    assert "Ours @ 5 Hz every 0.25 s" in note and "Ours @ 1 Hz every 1.25 s" in note
