@@ -78,6 +78,7 @@ CONTROL_DIM = 3  # [v, a, omega]
 
 # IMU channels, 100 Hz, vehicle frame.
 IMU_CHANNELS = ("ax", "ay", "az", "gx", "gy", "gz")  # specific force m/s^2, rate rad/s
+GRAVITY = 9.81  # m/s^2: what az reads at rest (z up)
 IMU_DIM = len(IMU_CHANNELS)
 IMU_GZ = IMU_CHANNELS.index("gz")
 

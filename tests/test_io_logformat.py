@@ -546,3 +546,52 @@ def test_speeds_in_m_s_pass_the_unit_check(tmp_path):
     write_drive(drive, tmp_path)
     back = read_drive(tmp_path)
     np.testing.assert_array_equal(back.frames.chassis, drive.frames.chassis)
+
+
+def _turning_drive():
+    """A 20 s drive that turns 1.2 rad and changes speed by 30 m/s in all, its IMU and
+    chassis in the schema's frame (x forward, y left, z up)."""
+    drive = synthetic_drive(100, seed=5)  # yaw rate 0.1 cos(.), its truth heading's rate
+    t = np.asarray(drive.frames.dt).size
+    speed = 8.0 + 4.0 * np.sin(np.linspace(0.0, 12.0, t))
+    imu, chassis = np.array(drive.frames.imu), np.array(drive.frames.chassis)
+    imu[:, 0] = np.gradient(speed, 0.01)
+    chassis[:, schema.CHASSIS_SPEED] = speed
+    return drive._replace(frames=drive.frames._replace(imu=imu, chassis=chassis))
+
+
+@pytest.mark.parametrize("flip, column, found", [
+    ((schema.IMU_CHANNELS.index("ay"), 2, 4, 5), "az", "z points down"),  # an FRD IMU
+    ((schema.IMU_GZ,), "gz", "turns against the truth heading"),
+    ((0, 1), "ax", "runs against the change of chassis.csv's speed"),
+])
+def test_an_imu_in_another_frame_is_refused_naming_the_column(tmp_path, flip, column, found):
+    drive = _turning_drive()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", schema.InputWarning)
+        read_drive(write_drive(drive, tmp_path / "as_is"))  # the schema's frame reads
+    imu = np.array(drive.frames.imu)
+    imu[:, list(flip)] *= -1.0
+    folder = write_drive(drive._replace(frames=drive.frames._replace(imu=imu)), tmp_path / "flip")
+    with pytest.raises(ValueError, match=rf"imu.csv: column {column}: expected .*{found}"):
+        read_drive(folder)
+
+
+def test_a_chassis_yaw_rate_turning_the_other_way_is_refused(tmp_path):
+    drive = _turning_drive()
+    chassis = np.array(drive.frames.chassis)
+    chassis[:, schema.CHASSIS_YAW_RATE] *= -1.0
+    folder = write_drive(drive._replace(frames=drive.frames._replace(chassis=chassis)),
+                         tmp_path / "log")
+    with pytest.raises(ValueError, match=r"chassis\.csv: column yaw_rate: expected a yaw rate"):
+        read_drive(folder)
+
+
+def test_without_a_truth_the_yaw_rate_is_checked_against_the_gnss_course(tmp_path):
+    drive = _turning_drive()
+    imu = np.array(drive.frames.imu)
+    imu[:, schema.IMU_GZ] *= -1.0
+    folder = write_drive(drive._replace(frames=drive.frames._replace(imu=imu)), tmp_path / "log")
+    (folder / "truth.csv").unlink()
+    with pytest.raises(ValueError, match=r"column gz: .* against the GNSS course"):
+        read_drive(folder)

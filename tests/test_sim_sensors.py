@@ -7,7 +7,7 @@ from jaxfuse import schema
 from jaxfuse.sim import config, scenarios, sensors, vehicle
 
 RATE = 100.0
-G = sensors.GRAVITY
+G = schema.GRAVITY
 
 
 @pytest.fixture(scope="module")

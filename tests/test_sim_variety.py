@@ -101,7 +101,7 @@ def test_imu_mount_tilt_shows_gravity_in_ax():
     if still.any():
         np.testing.assert_allclose(level[0, still, 0], 0.0, atol=1e-9)
     np.testing.assert_allclose(np.abs(tilted[0, :, 0] - level[0, :, 0] * np.cos(pitch)),
-                               sensors.GRAVITY * np.sin(pitch), rtol=1e-6)
+                               schema.GRAVITY * np.sin(pitch), rtol=1e-6)
 
 
 def test_absent_channels_are_derived_as_the_readers_derive_them(mixed):

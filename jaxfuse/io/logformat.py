@@ -93,6 +93,12 @@ was expected and what was found:
   grid's rate (a 5 Hz IMU, say): interpolating it onto the grid would invent the motion
   between its samples, so it is refused rather than silently smoothed (set ``rate_hz``
   in meta.json to a rate the streams support);
+* IMU or chassis channels in another frame convention where the drive shows it plainly
+  (:func:`_check_frames`): a median az below half of g (z down, as NED and FRD IMUs
+  have it, or gravity on another axis), a gz or chassis ``yaw_rate`` whose turns run
+  against the truth's heading (the GNSS course without a truth; correlation below -0.7
+  over at least 1 rad of turning), an ax against the chassis speed's change (below
+  -0.7 over at least 5 m/s of change);
 * a ``gnss_latency_s`` or ``latency`` outside [0, 1] s, ``solution_type`` or
   ``environment`` outside their enums, negative std, satellites or DOP, ``available``
   other than 0/1.
@@ -139,7 +145,9 @@ from jaxfuse.schema import (
     CHASSIS_STEERING,
     CHASSIS_WHEELS,
     CHASSIS_YAW_RATE,
+    GRAVITY,
     IMU_CHANNELS,
+    IMU_GZ,
     MAX_ACCEL,
     MAX_ANGLE,
     MAX_LATENCY,
@@ -642,6 +650,93 @@ def _check_speed_units(chassis_file: Path, t, chassis: np.ndarray, references) -
                 )
 
 
+# Frame checks refuse only what is plainly a convention away from the schema's.
+_UP_FRACTION = 0.5  # of g: a median az below this is more than 60 deg from z up
+_MIN_TURNING_RAD = 1.0  # total heading change the yaw-rate check needs
+_MIN_ACCELERATION_MPS = 5.0  # total speed change the forward check needs
+_SIGN_CORRELATION = 0.7  # |correlation| beyond which a reversed sign is plain
+_CHECK_INTERVAL_S = 0.5  # s: increments compared over intervals of about this
+
+
+def _increments(t, values, ref_t, ref, moving) -> tuple[np.ndarray, np.ndarray] | None:
+    """(reference increments, integrated ``values`` over the same intervals) over about
+    :data:`_CHECK_INTERVAL_S` between samples of ``ref`` (taken where ``moving``); None
+    where too few."""
+    keep = np.isfinite(ref) & moving & (ref_t > t[0]) & (ref_t < t[-1])
+    ref_t, ref = ref_t[keep], ref[keep]
+    if ref_t.size < 3:
+        return None
+    step = max(1, round(_CHECK_INTERVAL_S / max(float(np.median(np.diff(ref_t))), 1e-3)))
+    ref_t, ref = ref_t[::step], ref[::step]
+    close = np.diff(ref_t) < 3.0 * _CHECK_INTERVAL_S  # no gap between the two samples
+    integral = np.concatenate([[0.0], np.cumsum(0.5 * (values[1:] + values[:-1]) * np.diff(t))])
+    integrated = np.diff(np.interp(ref_t, t, integral))
+    return np.diff(ref)[close], integrated[close]
+
+
+def _reversed(found) -> bool:
+    """Whether the integrated signal plainly runs against its reference."""
+    if found is None or found[0].size < 5 or np.std(found[0]) == 0 or np.std(found[1]) == 0:
+        return False
+    return bool(np.corrcoef(found[0], found[1])[0, 1] < -_SIGN_CORRELATION)
+
+
+def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chassis_t: np.ndarray,
+                  chassis_samples: np.ndarray, gnss: dict, available: np.ndarray,
+                  truth: dict | None) -> None:
+    """Refuse IMU and chassis channels in another frame convention than the schema's
+    (x forward, y left, z up; rates counter-clockwise positive seen from above), where
+    the drive shows it plainly: gravity on another axis or pointing down, a yaw rate
+    that turns against the heading of the truth (or the GNSS course), a forward
+    acceleration against the speed's change. Converted logs get these wrong often
+    (NED or FRD IMUs: z down, y right), and a filter fed them drifts without a word."""
+    imu_file = files["imu"]
+    medians = {c: float(np.median(imu_samples[:, i])) for i, c in enumerate(("ax", "ay", "az"))}
+    if medians["az"] < _UP_FRACTION * GRAVITY:
+        axis = max(medians, key=lambda c: abs(medians[c]))
+        hint = ("z points down (an FRD or NED IMU: negate ay, az, gy and gz)"
+                if medians["az"] < -_UP_FRACTION * GRAVITY else
+                f"gravity is on {axis} (rotate the IMU into x forward, y left, z up)")
+        raise ValueError(
+            f"{imu_file}: column az: expected about +{GRAVITY:.1f} m/s^2 (z up: a car at rest "
+            f"reads az = +{GRAVITY:.1f}), got a median of {medians['az']:.2f}, and ax / ay "
+            f"{medians['ax']:.2f} / {medians['ay']:.2f}: {hint}")
+    if truth is not None:
+        heading_t, heading, speed_t, speed = truth["t"], truth["psi"], truth["t"], truth["v"]
+        source = f"truth heading ({files['truth'].name} column psi)"
+    else:
+        heading_t, heading = gnss["t"][available], gnss["psi"][available]
+        speed_t, speed = gnss["t"][available], gnss["v"][available]
+        source = f"GNSS course ({files['gnss'].name} column psi)"
+    finite = np.isfinite(heading)
+    heading = np.where(finite, heading, 0.0)
+    heading = np.where(finite, np.unwrap(heading), np.nan)
+    moving = np.abs(np.interp(heading_t, speed_t, np.nan_to_num(speed))) > _MOVING_SPEED
+    turning = [(imu_file, "gz", imu_t, imu_samples[:, IMU_GZ])]
+    if np.isfinite(chassis_samples[:, CHASSIS_YAW_RATE]).all():
+        turning.append((files["chassis"], "yaw_rate", chassis_t,
+                        chassis_samples[:, CHASSIS_YAW_RATE]))
+    for file, column, t, values in turning:
+        found = _increments(t, values, heading_t, heading, moving)
+        if (found is not None and np.sum(np.abs(found[0])) >= _MIN_TURNING_RAD
+                and _reversed(found)):
+            raise ValueError(
+                f"{file}: column {column}: expected a yaw rate counter-clockwise positive "
+                f"seen from above (z up), got one that turns against the {source} "
+                f"(correlation {np.corrcoef(*found)[0, 1]:.2f} over the drive's turns); is "
+                f"it z down (negate it)?")
+    reference_speed = chassis_samples[:, CHASSIS_SPEED]
+    found = _increments(imu_t, imu_samples[:, 0], chassis_t, reference_speed,
+                        np.abs(reference_speed) > _MOVING_SPEED)
+    if (found is not None and np.sum(np.abs(found[0])) >= _MIN_ACCELERATION_MPS
+            and _reversed(found)):
+        raise ValueError(
+            f"{imu_file}: column ax: expected the forward specific force (x forward), got "
+            f"one that runs against the change of {files['chassis'].name}'s speed "
+            f"(correlation {np.corrcoef(*found)[0, 1]:.2f}); is x backward (negate ax and "
+            f"ay, or rotate the IMU)?")
+
+
 def _latency(meta: LogMeta, folder: Path, files: dict, gnss: dict, available: np.ndarray,
              truth: dict | None) -> tuple[np.ndarray, str, float]:
     """Per-row fix latency, its source and its one value (NaN for a column); see the
@@ -827,6 +922,8 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
         references.append((f"truth speed ({files['truth'].name} column v)", truth["t"],
                            truth["v"]))
     _check_speed_units(files["chassis"], chassis["t"], chassis_samples, references)
+    _check_frames(files, imu["t"], imu_samples, chassis["t"], chassis_samples, gnss, available,
+                  truth)
     imu_values = resample(steps, imu["t"], imu_samples)
     chassis_values = derive_missing_chassis(
         imu_values, resample(steps, chassis["t"], chassis_samples), str(files["chassis"])

@@ -27,17 +27,15 @@ from jaxfuse.io.logformat import derive_missing_chassis
 from jaxfuse.sim import processes
 from jaxfuse.sim.vehicle import Car, Trajectory, nominal_car
 
-GRAVITY = 9.81  # m/s^2
-
 
 def true_specific_force(traj: Trajectory) -> np.ndarray:
     """Specific force in the vehicle frame, ``[B, T, 3]`` m/s^2 (gravity included)."""
     cg, sg = np.cos(traj.grade), np.sin(traj.grade)
     return np.stack(
         [
-            traj.accel + GRAVITY * sg,
-            traj.v * traj.yaw_rate + GRAVITY * cg * np.sin(traj.bank),
-            GRAVITY * cg * np.cos(traj.bank),
+            traj.accel + schema.GRAVITY * sg,
+            traj.v * traj.yaw_rate + schema.GRAVITY * cg * np.sin(traj.bank),
+            schema.GRAVITY * cg * np.cos(traj.bank),
         ],
         axis=-1,
     )
@@ -239,7 +237,7 @@ def chassis(
     scale = 1.0 + common + c.tyre_wheel_scale_std * processes.normal(rngs, (4,))
     # Slip ratio: driven (front) wheels spin up under traction, all wheels lock up a little
     # under braking; "speeding up" is acceleration along the direction of travel.
-    speeding_up = traj.accel * np.where(traj.v < 0, -1.0, 1.0) / GRAVITY
+    speeding_up = traj.accel * np.where(traj.v < 0, -1.0, 1.0) / schema.GRAVITY
     traction = c.slip_per_g * np.maximum(speeding_up, 0.0)
     braking = c.slip_per_g * np.minimum(speeding_up, 0.0)
     slip = np.stack([traction + braking] * 2 + [braking] * 2, axis=-1)
