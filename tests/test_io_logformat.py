@@ -1,6 +1,7 @@
 """The open log format: exact round trip, resampling of asynchronous logs, validation."""
 
 import json
+import re
 import sys
 import warnings
 from pathlib import Path
@@ -560,38 +561,26 @@ def _turning_drive():
     return drive._replace(frames=drive.frames._replace(imu=imu, chassis=chassis))
 
 
-@pytest.mark.parametrize("flip, column, found", [
-    ((schema.IMU_CHANNELS.index("ay"), 2, 4, 5), "az", "z points down"),  # an FRD IMU
-    ((schema.IMU_GZ,), "gz", "turns against the truth heading"),
-    ((0, 1), "ax", "runs against the change of chassis.csv's speed"),
+@pytest.mark.parametrize("stream, flip, truth, column, found", [
+    ("imu", (1, 2, 4, 5), True, "imu.csv: column az", "z points down"),  # an FRD IMU
+    ("imu", (schema.IMU_GZ,), True, "imu.csv: column gz", "turns against the truth heading"),
+    ("imu", (schema.IMU_GZ,), False, "imu.csv: column gz", "turns against the GNSS course"),
+    ("imu", (0, 1), True, "imu.csv: column ax", "runs against the change of chassis.csv"),
+    ("chassis", (schema.CHASSIS_YAW_RATE,), True, "chassis.csv: column yaw_rate",
+     "turns against the truth heading"),
 ])
-def test_an_imu_in_another_frame_is_refused_naming_the_column(tmp_path, flip, column, found):
+def test_channels_in_another_frame_are_refused_naming_the_column(tmp_path, stream, flip,
+                                                                 truth, column, found):
+    """Against the truth's heading, or the GNSS course where the log has no truth."""
     drive = _turning_drive()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", schema.InputWarning)
         read_drive(write_drive(drive, tmp_path / "as_is"))  # the schema's frame reads
-    imu = np.array(drive.frames.imu)
-    imu[:, list(flip)] *= -1.0
-    folder = write_drive(drive._replace(frames=drive.frames._replace(imu=imu)), tmp_path / "flip")
-    with pytest.raises(ValueError, match=rf"imu.csv: column {column}: expected .*{found}"):
-        read_drive(folder)
-
-
-def test_a_chassis_yaw_rate_turning_the_other_way_is_refused(tmp_path):
-    drive = _turning_drive()
-    chassis = np.array(drive.frames.chassis)
-    chassis[:, schema.CHASSIS_YAW_RATE] *= -1.0
-    folder = write_drive(drive._replace(frames=drive.frames._replace(chassis=chassis)),
-                         tmp_path / "log")
-    with pytest.raises(ValueError, match=r"chassis\.csv: column yaw_rate: expected a yaw rate"):
-        read_drive(folder)
-
-
-def test_without_a_truth_the_yaw_rate_is_checked_against_the_gnss_course(tmp_path):
-    drive = _turning_drive()
-    imu = np.array(drive.frames.imu)
-    imu[:, schema.IMU_GZ] *= -1.0
-    folder = write_drive(drive._replace(frames=drive.frames._replace(imu=imu)), tmp_path / "log")
-    (folder / "truth.csv").unlink()
-    with pytest.raises(ValueError, match=r"column gz: .* against the GNSS course"):
+    values = np.array(getattr(drive.frames, stream))
+    values[:, list(flip)] *= -1.0
+    folder = write_drive(drive._replace(frames=drive.frames._replace(**{stream: values})),
+                         tmp_path / "flipped")
+    if not truth:
+        (folder / "truth.csv").unlink()
+    with pytest.raises(ValueError, match=rf"{re.escape(column)}: expected .*{found}"):
         read_drive(folder)

@@ -674,11 +674,16 @@ def _increments(t, values, ref_t, ref, moving) -> tuple[np.ndarray, np.ndarray] 
     return np.diff(ref)[close], integrated[close]
 
 
-def _reversed(found) -> bool:
-    """Whether the integrated signal plainly runs against its reference."""
-    if found is None or found[0].size < 5 or np.std(found[0]) == 0 or np.std(found[1]) == 0:
-        return False
-    return bool(np.corrcoef(found[0], found[1])[0, 1] < -_SIGN_CORRELATION)
+def _reversed_correlation(found, least: float) -> float | None:
+    """The correlation of :func:`_increments`' pair where the integrated signal plainly
+    runs against its reference (below -:data:`_SIGN_CORRELATION`, over reference
+    increments of at least ``least`` in all), else None."""
+    if found is None or found[0].size < 5 or np.sum(np.abs(found[0])) < least:
+        return None
+    if np.std(found[0]) == 0 or np.std(found[1]) == 0:
+        return None
+    correlation = float(np.corrcoef(found[0], found[1])[0, 1])
+    return correlation if correlation < -_SIGN_CORRELATION else None
 
 
 def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chassis_t: np.ndarray,
@@ -717,24 +722,24 @@ def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chass
         turning.append((files["chassis"], "yaw_rate", chassis_t,
                         chassis_samples[:, CHASSIS_YAW_RATE]))
     for file, column, t, values in turning:
-        found = _increments(t, values, heading_t, heading, moving)
-        if (found is not None and np.sum(np.abs(found[0])) >= _MIN_TURNING_RAD
-                and _reversed(found)):
+        correlation = _reversed_correlation(_increments(t, values, heading_t, heading, moving),
+                                            _MIN_TURNING_RAD)
+        if correlation is not None:
             raise ValueError(
                 f"{file}: column {column}: expected a yaw rate counter-clockwise positive "
                 f"seen from above (z up), got one that turns against the {source} "
-                f"(correlation {np.corrcoef(*found)[0, 1]:.2f} over the drive's turns); is "
-                f"it z down (negate it)?")
-    reference_speed = chassis_samples[:, CHASSIS_SPEED]
-    found = _increments(imu_t, imu_samples[:, 0], chassis_t, reference_speed,
-                        np.abs(reference_speed) > _MOVING_SPEED)
-    if (found is not None and np.sum(np.abs(found[0])) >= _MIN_ACCELERATION_MPS
-            and _reversed(found)):
+                f"(correlation {correlation:.2f} over the drive's turns); is it z down "
+                f"(negate it)?")
+    speed = chassis_samples[:, CHASSIS_SPEED]
+    correlation = _reversed_correlation(
+        _increments(imu_t, imu_samples[:, 0], chassis_t, speed, np.abs(speed) > _MOVING_SPEED),
+        _MIN_ACCELERATION_MPS)
+    if correlation is not None:
         raise ValueError(
             f"{imu_file}: column ax: expected the forward specific force (x forward), got "
             f"one that runs against the change of {files['chassis'].name}'s speed "
-            f"(correlation {np.corrcoef(*found)[0, 1]:.2f}); is x backward (negate ax and "
-            f"ay, or rotate the IMU)?")
+            f"(correlation {correlation:.2f}); is x backward (negate ax and ay, or rotate "
+            f"the IMU)?")
 
 
 def _latency(meta: LogMeta, folder: Path, files: dict, gnss: dict, available: np.ndarray,
