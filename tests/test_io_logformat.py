@@ -550,15 +550,30 @@ def test_speeds_in_m_s_pass_the_unit_check(tmp_path):
 
 
 def _turning_drive():
-    """A 20 s drive that turns 1.2 rad and changes speed by 30 m/s in all, its IMU and
-    chassis in the schema's frame (x forward, y left, z up)."""
-    drive = synthetic_drive(100, seed=5)  # yaw rate 0.1 cos(.), its truth heading's rate
+    """A 20 s drive circling through 7 rad at a varying yaw rate and speed (30 m/s of
+    change in all), its IMU and chassis in the schema's frame (x forward, y left, z up)
+    and its truth and fixes consistent with them."""
+    drive = synthetic_drive(100, seed=5)
     t = np.asarray(drive.frames.dt).size
     speed = 8.0 + 4.0 * np.sin(np.linspace(0.0, 12.0, t))
+    yaw_rate = 0.35 + 0.1 * np.cos(np.linspace(0.0, 5.0, t))
+    psi0 = float(drive.initial_state[3])
+    heading = psi0 + np.cumsum(yaw_rate * 0.01)
+    before = np.concatenate([[psi0], heading[:-1]])
+    x, y = np.cumsum(np.cos(before) * speed * 0.01), np.cumsum(np.sin(before) * speed * 0.01)
+    truth = np.stack([x, y, speed, np.angle(np.exp(1j * heading))], -1)
     imu, chassis = np.array(drive.frames.imu), np.array(drive.frames.chassis)
-    imu[:, 0] = np.gradient(speed, 0.01)
+    imu[:, 0], imu[:, schema.IMU_GZ] = np.gradient(speed, 0.01), yaw_rate
     chassis[:, schema.CHASSIS_SPEED] = speed
-    return drive._replace(frames=drive.frames._replace(imu=imu, chassis=chassis))
+    chassis[:, 1:5] = speed[:, None]
+    chassis[:, schema.CHASSIS_YAW_RATE] = yaw_rate
+    z = np.array(drive.gnss.z)
+    fixes = truth[19::20] + np.random.default_rng(5).normal(0, 1, z.shape) * [0.3, 0.3, 0.1, 0.02]
+    z = np.where(np.isnan(z), np.nan, fixes).astype(np.float32)
+    return drive._replace(frames=drive.frames._replace(imu=imu, chassis=chassis),
+                          truth=truth.astype(np.float32),
+                          initial_state=np.float32([0.0, 0.0, speed[0], psi0]),
+                          gnss=drive.gnss._replace(z=z))
 
 
 @pytest.mark.parametrize("stream, flip, truth, column, found", [
@@ -583,4 +598,38 @@ def test_channels_in_another_frame_are_refused_naming_the_column(tmp_path, strea
     if not truth:
         (folder / "truth.csv").unlink()
     with pytest.raises(ValueError, match=rf"{re.escape(column)}: expected .*{found}"):
+        read_drive(folder)
+
+
+def _edited(drive, table: str, edit):
+    """``drive`` with ``edit`` applied to its truth or fixes ``[K, 4]`` (x, y, v, psi)."""
+    if table == "truth":
+        return drive._replace(truth=edit(np.array(drive.truth)))
+    return drive._replace(gnss=drive.gnss._replace(z=edit(np.array(drive.gnss.z))))
+
+
+def _bearing(s):
+    s[:, 3] = np.angle(np.exp(1j * (np.pi / 2 - s[:, 3])))
+    return s
+
+
+def _swapped(s):
+    return s[:, [1, 0, 2, 3]]
+
+
+def _quarter_turned(s):
+    s[:, 3] = np.angle(np.exp(1j * (s[:, 3] - np.pi / 2)))
+    return s
+
+
+@pytest.mark.parametrize("table, edit, found", [
+    ("truth", _bearing, "pi/2 minus the direction of travel"),
+    ("gnss", _bearing, "pi/2 minus the direction of travel"),
+    ("gnss", _swapped, "or x and y swapped"),
+    ("truth", _quarter_turned, r"offset by a constant -1\.57 rad"),
+])
+def test_a_heading_in_another_convention_is_refused(tmp_path, table, edit, found):
+    folder = write_drive(_edited(_turning_drive(), table, edit), tmp_path / "log")
+    pattern = rf"{table}\.csv: column psi: expected the ENU yaw.*{found}"
+    with pytest.raises(ValueError, match=pattern):
         read_drive(folder)

@@ -99,6 +99,9 @@ was expected and what was found:
   against the truth's heading (the GNSS course without a truth; correlation below -0.7
   over at least 1 rad of turning), an ax against the chassis speed's change (below
   -0.7 over at least 5 m/s of change);
+* a gnss or truth ``psi`` that is not the ENU yaw of the rows' own direction of travel
+  (:func:`_check_heading_convention`, over 20 m and 10 m driven above 3 m/s): pi/2
+  minus it (a compass bearing, or x and y swapped) or a constant offset beyond 0.3 rad;
 * a ``gnss_latency_s`` or ``latency`` outside [0, 1] s, ``solution_type`` or
   ``environment`` outside their enums, negative std, satellites or DOP, ``available``
   other than 0/1.
@@ -686,6 +689,64 @@ def _reversed_correlation(found, least: float) -> float | None:
     return correlation if correlation < -_SIGN_CORRELATION else None
 
 
+# m driven between the positions whose direction is compared: the truth's, and the
+# fixes' (metres of error each)
+_TRAVEL_BASELINE_M = {"truth": 10.0, "gnss": 20.0}
+_TRAVEL_SPEED = 3.0  # m/s: slower, a heading and the direction of travel may part
+_AGREEMENT = 0.8  # mean resultant length of two angles that plainly agree
+_DISAGREEMENT = 0.5  # and below which they do not
+
+
+def _check_heading_convention(file: Path, stream: str, t, x, y, psi, v) -> None:
+    """Refuse a ``psi`` column that is not the ENU yaw of the positions' direction of
+    travel where the drive shows it plainly: a compass bearing (clockwise from north,
+    so pi/2 - yaw, or x and y swapped) or a constant offset. Both are common when logs
+    are converted, and a filter fed them takes every heading fix as wild or follows it.
+
+    Args:
+      file: the table, for the message.
+      stream: "truth" or "gnss" (:data:`_TRAVEL_BASELINE_M`).
+      t, x, y, psi, v: ``[K]`` the rows' times (s), positions (m), headings (rad) and
+        speeds (m/s); rows with a NaN are left out.
+    """
+    ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(psi) & np.isfinite(v)
+    t, x, y, psi, v = (np.asarray(a, np.float64)[ok] for a in (t, x, y, psi, v))
+    if t.size < 10:
+        return
+    driven = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
+    ahead = np.searchsorted(driven, driven + _TRAVEL_BASELINE_M[stream])
+    rows = np.flatnonzero((ahead < t.size) & (np.abs(v) > _TRAVEL_SPEED))
+    rows = rows[t[np.minimum(ahead[rows], t.size - 1)] - t[rows] < 10.0]  # no gap between
+    if rows.size < 10:
+        return
+    far = ahead[rows]
+    travel = np.arctan2(y[far] - y[rows], x[far] - x[rows])
+    heading = np.angle(np.exp(1j * psi[rows]) + np.exp(1j * psi[far]))  # mid-baseline
+    forward = np.where(v[rows] < 0, heading + np.pi, heading)  # reversing: travel behind
+
+    def agreement(difference):
+        mean = np.mean(np.exp(1j * difference))
+        return float(np.abs(mean)), float(np.angle(mean))
+
+    same, offset = agreement(forward - travel)
+    mirrored, _ = agreement(forward + travel - np.pi / 2)
+    turned = float(np.abs(np.mean(np.exp(1j * travel))))  # 1: one direction all along
+    if same >= _AGREEMENT and abs(offset) < 0.3:
+        return
+    if mirrored >= _AGREEMENT and same < _DISAGREEMENT and turned < 0.9:
+        raise ValueError(
+            f"{file}: column psi: expected the ENU yaw (counter-clockwise from east, x "
+            f"east, y north), got pi/2 minus the direction of travel of x, y (agreement "
+            f"{mirrored:.2f}, against {same:.2f} for the yaw itself): a compass bearing "
+            f"(clockwise from north: psi = pi/2 - bearing), or x and y swapped?")
+    if same >= _AGREEMENT:
+        raise ValueError(
+            f"{file}: column psi: expected the ENU yaw of the direction of travel of x, y, "
+            f"got it offset by a constant {offset:.2f} rad ({np.degrees(offset):.0f} deg; "
+            f"agreement {same:.2f}): a yaw from another axis, or a heading antenna mounted "
+            f"across the car (add {-offset:.2f} rad)?")
+
+
 def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chassis_t: np.ndarray,
                   chassis_samples: np.ndarray, gnss: dict, available: np.ndarray,
                   truth: dict | None) -> None:
@@ -927,6 +988,12 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
         references.append((f"truth speed ({files['truth'].name} column v)", truth["t"],
                            truth["v"]))
     _check_speed_units(files["chassis"], chassis["t"], chassis_samples, references)
+    # the headings first: the frame checks compare the yaw rates with them
+    for stream, table, rows in (("gnss", gnss, available), ("truth", truth, None)):
+        if table is not None:
+            rows = slice(None) if rows is None else rows
+            _check_heading_convention(files[stream], stream, *(table[c][rows] for c in
+                                                               ("t", "x", "y", "psi", "v")))
     _check_frames(files, imu["t"], imu_samples, chassis["t"], chassis_samples, gnss, available,
                   truth)
     imu_values = resample(steps, imu["t"], imu_samples)
