@@ -308,9 +308,8 @@ def cycle_note(drive: schema.Drive) -> str:
     every cycle, and a drive read from another receiver rate has cycles of its own
     (:func:`read_drive_at_model_rate`)."""
     r = schema.predictions_per_update(drive)
-    cycle_s = float(np.median(np.asarray(drive.frames.dt, np.float64).reshape(-1, r).sum(-1)))
-    fixes = np.asarray(drive.gnss.available)
-    fix_hz = fixes.sum() / max(float(np.sum(drive.frames.dt)), 1e-9)
+    cycle_s = schema.median_cycle_s(drive)
+    fix_hz = np.sum(drive.gnss.available) / max(float(np.sum(drive.frames.dt)), 1e-9)
     rows = ", ".join(f"{METHOD_LABELS[k]} every {f * cycle_s:.3g} s"
                      for k, f in RATE_FACTORS.items())
     return (f"Drive: cycles of {cycle_s:.4g} s (R = {r} steps), {fix_hz:.3g} fixes per "

@@ -452,6 +452,12 @@ def predictions_per_update(drive: Drive) -> int:
     return num_steps // num_epochs
 
 
+def median_cycle_s(drive: Drive) -> float:
+    """The median length of one unbatched drive's cycles, s (R steps of data dt each)."""
+    r = predictions_per_update(drive)
+    return float(np.median(np.asarray(drive.frames.dt, np.float64).reshape(-1, r).sum(-1)))
+
+
 def to_cycles(frames: SensorFrames, gnss: GnssEpochs) -> Cycles:
     """Reshape frames ``[..., T, C]`` into cycles ``[..., N, R, C]`` with R = T // N.
 

@@ -601,6 +601,29 @@ def test_channels_in_another_frame_are_refused_naming_the_column(tmp_path, strea
         read_drive(folder)
 
 
+@pytest.mark.parametrize("every", [2, 4])
+def test_a_gnss_course_with_gaps_is_unwrapped_across_them(tmp_path, every):
+    """Without a truth, courses missing every 2nd or 4th epoch (as below a receiver's course
+    speed) while the car circles through +-pi: the yaw rate reads as it is, and is refused
+    reversed."""
+    drive = _turning_drive()
+    z = np.array(drive.gnss.z)
+    z[::every, 3] = np.nan
+    drive = drive._replace(gnss=drive.gnss._replace(z=z))
+    imu = np.array(drive.frames.imu)
+    imu[:, schema.IMU_GZ] *= -1.0
+    reversed_gz = drive._replace(frames=drive.frames._replace(imu=imu))
+    folders = [write_drive(d, tmp_path / name) for d, name in ((drive, "as_is"),
+                                                                (reversed_gz, "reversed"))]
+    for folder in folders:
+        (folder / "truth.csv").unlink()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", schema.InputWarning)
+        read_drive(folders[0])
+    with pytest.raises(ValueError, match=r"column gz: .* against the GNSS course"):
+        read_drive(folders[1])
+
+
 def _edited(drive, table: str, edit):
     """``drive`` with ``edit`` applied to its truth or fixes ``[K, 4]`` (x, y, v, psi)."""
     if table == "truth":

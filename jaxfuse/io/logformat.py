@@ -138,6 +138,7 @@ from jaxfuse.io.resample import (
     resample,
     resample_truth,
     thin_fixes,
+    whole_ratio,
 )
 from jaxfuse.schema import (
     CHASSIS_ACCEL_FORWARD,
@@ -716,7 +717,7 @@ def _check_heading_convention(file: Path, stream: str, t, x, y, psi, v) -> None:
     driven = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
     ahead = np.searchsorted(driven, driven + _TRAVEL_BASELINE_M[stream])
     rows = np.flatnonzero((ahead < t.size) & (np.abs(v) > _TRAVEL_SPEED))
-    rows = rows[t[np.minimum(ahead[rows], t.size - 1)] - t[rows] < 10.0]  # no gap between
+    rows = rows[t[ahead[rows]] - t[rows] < 10.0]  # no gap between
     if rows.size < 10:
         return
     far = ahead[rows]
@@ -774,9 +775,9 @@ def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chass
         heading_t, heading = gnss["t"][available], gnss["psi"][available]
         speed_t, speed = gnss["t"][available], gnss["v"][available]
         source = f"GNSS course ({files['gnss'].name} column psi)"
+    heading = np.array(heading, np.float64)
     finite = np.isfinite(heading)
-    heading = np.where(finite, heading, 0.0)
-    heading = np.where(finite, np.unwrap(heading), np.nan)
+    heading[finite] = np.unwrap(heading[finite])  # across gaps too, not through a filler
     moving = np.abs(np.interp(heading_t, speed_t, np.nan_to_num(speed))) > _MOVING_SPEED
     turning = [(imu_file, "gz", imu_t, imu_samples[:, IMU_GZ])]
     if np.isfinite(chassis_samples[:, CHASSIS_YAW_RATE]).all():
@@ -886,12 +887,6 @@ def _aligned_grid(meta: LogMeta, imu_t, chassis_t, gnss_t) -> Grid | None:
     return Grid(imu_t, meta.t_initial, epoch_times, fix_index, r)
 
 
-def _whole_ratio(r: int, r_model: int) -> bool:
-    """Whether R = ``r`` steps per cycle are brought to ``r_model`` exactly (one divides
-    the other: :func:`jaxfuse.io.segments.conform`)."""
-    return r % r_model == 0 or r_model % r == 0
-
-
 def _model_grid(fix_t, t_lo: float, t_hi: float, rate_hz: float,
                 cycle: tuple[int, float] | None) -> tuple[Grid, float]:
     """The resampled grid and its rate (Hz): at ``rate_hz``, unless the fix period there
@@ -905,7 +900,7 @@ def _model_grid(fix_t, t_lo: float, t_hi: float, rate_hz: float,
         return make_grid(fix_t, t_lo, t_hi, rate_hz=rate_hz), rate_hz
     r_model, cycle_s = cycle
     period = float(np.median(np.diff(fix_t)))
-    if _whole_ratio(max(1, round(period * rate_hz)), r_model):
+    if whole_ratio(max(1, round(period * rate_hz)), r_model):
         return make_grid(fix_t, t_lo, t_hi, rate_hz=rate_hz), rate_hz
     keep_every, cycles_per_fix = model_cycle(period, cycle_s)
     length = period * keep_every / cycles_per_fix
@@ -955,8 +950,8 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
                                                       truth)
 
     grid = _aligned_grid(meta, imu["t"], chassis["t"], gnss["t"])
-    if grid is not None and cycle is not None and not _whole_ratio(grid.predictions_per_update,
-                                                                   cycle[0]):
+    if grid is not None and cycle is not None and not whole_ratio(grid.predictions_per_update,
+                                                                  cycle[0]):
         grid = None  # on a grid of its own, but one the model's R cannot be brought to
     if grid is None:
         streams = [imu["t"], chassis["t"]] + ([truth["t"]] if truth is not None else [])

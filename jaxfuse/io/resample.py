@@ -166,6 +166,13 @@ CYCLE_FACTOR_LIMIT = 1.42
 _WHOLE_TOLERANCE = 0.01  # relative: a period ratio this close to an integer is it
 
 
+def whole_ratio(r: int, r_model: int) -> bool:
+    """Whether R = ``r`` steps per cycle are brought to ``r_model`` exactly, one dividing
+    the other (:func:`jaxfuse.io.segments.conform`: every k-th fix kept, or k - 1 empty
+    cycles between fixes)."""
+    return r % r_model == 0 or r_model % r == 0
+
+
 def model_cycle(period: float, cycle_s: float) -> tuple[int, int]:
     """How fixes every ``period`` s meet a model whose cycle is ``cycle_s``: (k, m), a cycle
     of k fix periods (every k-th fix kept) or of 1/m of one (m - 1 cycles with no message

@@ -174,22 +174,19 @@ def conform(drive: schema.Drive, name: str, rate_hz: float,
     """
     model_cycle_s = predictions_per_update / rate_hz
     r = schema.predictions_per_update(drive)
-    if r == predictions_per_update:
-        pass
-    elif r % predictions_per_update == 0:
-        drive = schema.expand_epochs(drive, r // predictions_per_update)
-    elif predictions_per_update % r == 0:
-        factor = predictions_per_update // r
-        drive = schema.decimate_gnss(schema.trim_epochs(drive, factor), factor)
-    else:
+    if not resample.whole_ratio(r, predictions_per_update):
         raise ValueError(
             f"{name}: GNSS every {r} prediction steps; the model updates every R = "
             f"{predictions_per_update} steps, and a drive in memory is only brought to it "
             f"exactly (every k-th fix kept, or k - 1 cycles with no message between fixes); "
             f"read the log with the model's cycle (jaxfuse.io.read_drive(path, cycle)) to "
             f"resample it")
-    dt = np.asarray(drive.frames.dt, np.float64)
-    cycle_s = float(np.median(dt.reshape(-1, predictions_per_update).sum(axis=1)))
+    if r > predictions_per_update:
+        drive = schema.expand_epochs(drive, r // predictions_per_update)
+    elif r < predictions_per_update:
+        factor = predictions_per_update // r
+        drive = schema.decimate_gnss(schema.trim_epochs(drive, factor), factor)
+    cycle_s = schema.median_cycle_s(drive)
     factor = cycle_s / model_cycle_s
     if not 1.0 / resample.CYCLE_FACTOR_LIMIT <= factor <= resample.CYCLE_FACTOR_LIMIT:
         raise ValueError(
