@@ -33,7 +33,10 @@ fine-tuning. A ``--drive`` whose GNSS rate is not the model's is brought to the 
 first, exactly or not at all (:func:`jaxfuse.io.segments.conform`: every k-th fix of a
 faster receiver; a slower one's fixes with empty cycles between). With ``--logs`` (log
 folders, comma2k19 segments or folders of them, as ``train.py --logs`` takes) every
-drive is cut into 20 s windows, evaluated together as split ``logs``.
+drive is cut into 20 s windows, evaluated together as split ``logs``. A ``--drive`` without
+a truth gets each method's estimates instead of errors (:func:`estimate_without_truth`:
+``estimates.csv``, ``trajectories.png`` and ``table.md``), every method started from the
+drive's first fix that gives a heading.
 
 On the simulator's test split, which mixes receiver profiles, ``table.md`` and
 ``metrics.json`` (``test_by_receiver``) also break the errors down by profile; the profile
@@ -79,12 +82,13 @@ RATE_FACTORS = {"ours_5hz": 1, "ours_2.5hz": 2, "ours_1hz": 5}
 TRIP_METHODS = ("gnss", "ekf_tuned", "ours_5hz")
 
 
-def learned_method(model, params) -> Method:
-    """The learned filter behind the baselines' interface."""
+def learned_method(model, params, unaided_s: float = 0.0) -> Method:
+    """The learned filter behind the baselines' interface; ``unaided_s``: how long its
+    initial state has been dead-reckoned (0: the truth, see :func:`jaxfuse.filter.init_carry`)."""
     return Method(
         name="ours",
         params=params,
-        init_carry=lambda p, state: jf.init_carry(model, state),
+        init_carry=lambda p, state: jf.init_carry(model, state, unaided_s=unaided_s),
         run=lambda p, carry, cycles: jf.run(model, p, carry, cycles),
     )
 
@@ -303,6 +307,58 @@ def evaluate_real_drive(config, model, params, drive: schema.Drive, name: str, o
     return all_metrics
 
 
+def estimate_without_truth(config, model, params, drive: schema.Drive, t_initial: float,
+                           out_dir: Path, ekf_params_path: Path, agrobot_dir: Path) -> Path:
+    """A drive with no truth (no batch axis): every method from the drive's first fix that
+    gives a heading (:func:`jaxfuse.schema.start_from_fixes`), each told that its start
+    is a fix's as training's perturbed starts are (``config.augment``: the learned filter
+    dead-reckoned for ``perturbed_start_age_s``, the EKFs with the initial std
+    ``initial_error_std``). Writes ``estimates.csv`` (each method's updated state at each
+    epoch, on the log's clock), ``trajectories.png`` and ``table.md`` (which says why
+    there are no errors); returns the CSV's path."""
+    from jaxfuse import plots  # matplotlib only when writing a report
+
+    r = schema.predictions_per_update(drive)
+    epoch_times = t_initial + np.cumsum(np.asarray(drive.frames.dt, np.float64))[r - 1 :: r]
+    drive, first = schema.start_from_fixes(drive)
+    drive = schema.trim_epochs(drive, int(np.lcm.reduce(list(RATE_FACTORS.values()))))
+    epoch_times = epoch_times[first + 1 :][: drive.gnss.available.shape[0]]
+    log_std = np.log(np.asarray(config.augment.initial_error_std, np.float32))
+    methods = {key: m._replace(params=m.params._replace(log_initial_std=log_std))
+               if key.startswith("ekf") else m
+               for key, m in baseline_methods(ekf_params_path, agrobot_dir).items()}
+    learned = learned_method(model, params, config.augment.perturbed_start_age_s)
+    results = run_all(methods, learned, jax.tree.map(lambda a: np.asarray(a)[None], drive))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    columns, header = [epoch_times], ["t"]
+    for key, (est, _, method) in results.items():
+        # At every epoch of the drive's own R, also for the rows run on fewer fixes.
+        state = metrics.frame_estimates(est.predicted, est.updated)[0][r - 1 :: r]
+        if not method.has_heading:
+            state[:, 3] = np.nan
+        columns += list(state.T)
+        header += [f"{key}_{name}" for name in ("x", "y", "v", "psi")]
+    csv = out_dir / "estimates.csv"
+    np.savetxt(csv, np.column_stack(columns), delimiter=",", header=",".join(header),
+               comments="", fmt="%.6f")
+    x, y, v, psi = np.asarray(drive.initial_state, np.float64)
+    table = (
+        f"{cycle_note(drive)}The log has no truth, so no error is computed. Every method "
+        f"starts at t = {epoch_times[0] - float(np.sum(drive.frames.dt[:r])):.3f} s, at the "
+        f"fix of epoch {first} (x {x:.2f} m, y {y:.2f} m, v {v:.2f} m/s, psi {psi:.4f} rad), "
+        f"told that the start is a fix's: the learned filter as "
+        f"{config.augment.perturbed_start_age_s:g} s of dead reckoning, the EKFs with an "
+        f"initial std of {', '.join(f'{s:g}' for s in config.augment.initial_error_std)} "
+        f"(m, m, m/s, rad). Each method's state after each epoch's update is in "
+        f"{csv.name} (columns METHOD_x, _y, _v, _psi; t on the log's clock, s; Agrobot "
+        f"estimates no heading).\n")
+    (out_dir / "table.md").write_text(table)
+    plots.trajectories({k: results[k][:2] for k in TRIP_METHODS}, METHOD_LABELS,
+                       out_dir / "trajectories.png", "drive without truth: trajectories")
+    print(table)
+    return csv
+
+
 def cycle_note(drive: schema.Drive) -> str:
     """What the rows' rates mean on ``drive`` (no batch axis): "@ 5 Hz" is the model's
     every cycle, and a drive read from another receiver rate has cycles of its own
@@ -335,16 +391,22 @@ def _workdir_of(checkpoint: Path) -> Path:
     return checkpoint.parent if checkpoint.name in ("best", "checkpoints") else checkpoint
 
 
-def read_drive_at_model_rate(config, path) -> schema.Drive:
-    """An open-format log (:func:`jaxfuse.io.read_drive`) brought to the model's R as
+def read_log_at_model_rate(config, path) -> tuple[schema.Drive, float]:
+    """An open-format log (:func:`jaxfuse.io.read_log`) brought to the model's R as
     training on logs reads it (:func:`jaxfuse.io.segments.conform`): a 10 Hz receiver's
     every other fix, a 1 Hz one's fixes with four empty cycles between, a 4 Hz one's fixes
-    each ending a cycle of R steps."""
+    each ending a cycle of R steps; with the initial state's time on the log's clock (s)."""
     from jaxfuse import io, training_data
     from jaxfuse.io import segments
 
     rate_hz, r = training_data.rates(config)
-    return segments.conform(io.read_drive(path, (r, r / rate_hz)), str(path), rate_hz, r)
+    log = io.read_log(path, (r, r / rate_hz))
+    return segments.conform(log.drive, str(path), rate_hz, r), log.info.t_initial
+
+
+def read_drive_at_model_rate(config, path) -> schema.Drive:
+    """:func:`read_log_at_model_rate`'s drive."""
+    return read_log_at_model_rate(config, path)[0]
 
 
 _COMMA2K19 = flags.DEFINE_string("comma2k19", None, "a comma2k19 segment folder to evaluate on")
@@ -415,7 +477,12 @@ def main(argv):
             drive, name = io.read_comma2k19_segment(_COMMA2K19.value, gnss_rate=5.0).drive, (
                 "comma2k19")
         else:
-            drive, name = read_drive_at_model_rate(config, _DRIVE.value), "drive"
+            drive, t_initial = read_log_at_model_rate(config, _DRIVE.value)
+            name = "drive"
+            if not np.isfinite(drive.truth).any():
+                estimate_without_truth(config, model, params, drive, t_initial, out,
+                                       ekf_path, agrobot_dir)
+                return
         evaluate_real_drive(config, model, params, drive, name, out, ekf_path, agrobot_dir)
         return
     evaluate_and_report(config, model, params, out, workdir / "data_cache", ekf_path,

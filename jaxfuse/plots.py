@@ -128,7 +128,8 @@ def hard_stretches(results: dict, window_s: float = 30.0) -> list[tuple[str, int
 def _plot_paths(ax, results, labels, start=0, stop=None):
     _, drive = results["gnss"]
     truth = np.asarray(drive.truth[0])[start:stop]
-    ax.plot(truth[:, 0], truth[:, 1], color="black", lw=2.2, label="truth", zorder=1)
+    if np.isfinite(truth[:, :2]).any():
+        ax.plot(truth[:, 0], truth[:, 1], color="black", lw=2.2, label="truth", zorder=1)
     for key, (est, _) in results.items():
         path = metrics.frame_estimates(est.predicted, est.updated)[0][start:stop]
         if key == "gnss":
@@ -143,6 +144,17 @@ def _plot_paths(ax, results, labels, start=0, stop=None):
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("east (m)")
     ax.set_ylabel("north (m)")
+
+
+def trajectories(results: dict, labels: dict[str, str], path: Path, title: str):
+    """Every method's trajectory over the GNSS fixes (and the truth where there is one)."""
+    fig, ax = plt.subplots(figsize=(10, 9))
+    _plot_paths(ax, results, labels)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def trip(results: dict, labels: dict[str, str], path: Path, title: str = "trip"):

@@ -441,6 +441,66 @@ def split_windows(drive: Drive, num_steps: int) -> Drive:
     )
 
 
+# How far apart two fixes must lie for their direction to stand in for the start's heading
+# where the receiver reports none: two metre-level fixes' errors then turn it by ~3 deg.
+START_BASELINE_M = 30.0
+
+
+def start_from_fixes(drive: Drive) -> tuple[Drive, int]:
+    """A drive with no truth (no batch axis) started from its own first usable fix that
+    gives a heading: (the drive from that fix on, the fix's epoch index in ``drive``).
+
+    The initial state is the fix's position moved on by its latency at its speed, its
+    speed (the chassis' where it gives none) and its heading: the fix's ``psi``, else the
+    direction to the first later usable fix at least :data:`START_BASELINE_M` away, less
+    the direction of that stretch in the car's frame by the gyro and the chassis speed
+    (so turns and reversing are taken out). The cycles up to and including that
+    fix are dropped, so the filters start at its epoch.
+
+    Raises:
+      ValueError: no usable fix with a position and a heading to start from.
+    """
+    r = predictions_per_update(drive)
+    gnss = GnssEpochs(*map(np.asarray, drive.gnss))
+    z = np.where(np.asarray(usable(gnss))[:, None], gnss.z, np.nan)
+    fixes = np.flatnonzero(np.isfinite(z[:, :2]).all(axis=1))
+    speed = np.asarray(drive.frames.chassis)[r - 1 :: r, CHASSIS_SPEED]
+    for i, n in enumerate(fixes):
+        psi = z[n, 3]
+        if not np.isfinite(psi):
+            away = np.linalg.norm(z[fixes[i + 1 :], :2] - z[n, :2], axis=1) >= START_BASELINE_M
+            if not away.any():
+                continue
+            later = fixes[i + 1 :][np.argmax(away)]
+            east, north = z[later, :2] - z[n, :2]
+            # The chord's direction, less the direction the gyro and the wheels give the same
+            # stretch in the car's frame at the first fix, is the heading there.
+            steps = slice((n + 1) * r, (later + 1) * r)
+            dt = np.asarray(drive.frames.dt, np.float64)[steps]
+            turned = np.cumsum(np.asarray(drive.frames.imu, np.float64)[steps, IMU_GZ] * dt)
+            ahead = np.asarray(drive.frames.chassis, np.float64)[steps, CHASSIS_SPEED] * dt
+            psi = np.arctan2(north, east) - np.arctan2(np.sum(ahead * np.sin(turned)),
+                                                       np.sum(ahead * np.cos(turned)))
+        v = z[n, 2] if np.isfinite(z[n, 2]) else speed[n]
+        travelled = v * gnss.latency[n]
+        state = np.array([z[n, 0] + travelled * np.cos(psi), z[n, 1] + travelled * np.sin(psi),
+                          v, np.angle(np.exp(1j * psi))], np.float32)
+        keep = slice((n + 1) * r, None)
+        if n + 1 == z.shape[0]:
+            break  # the fix ends the drive: nothing is left to run
+        return Drive(
+            frames=SensorFrames(*(np.asarray(a)[keep] for a in drive.frames)),
+            gnss=GnssEpochs(*(a[n + 1 :] for a in gnss)),
+            truth=np.asarray(drive.truth)[keep],
+            initial_state=state,
+            environment=np.asarray(drive.environment)[n + 1 :],
+        ), int(n)
+    raise ValueError(
+        f"gnss: expected a usable fix with a position and a heading (its psi, or a later fix "
+        f"at least {START_BASELINE_M:.0f} m away) to start from, as the drive has no truth; "
+        f"found {fixes.size} usable fixes and none that gives a heading")
+
+
 def predictions_per_update(drive: Drive) -> int:
     """R = T // N for a drive (static: from shapes)."""
     num_steps = drive.truth.shape[-2]

@@ -161,3 +161,36 @@ def test_a_drive_report_says_what_its_cycles_make_of_the_rates():
     note = evaluate.cycle_note(drive)
     assert note.startswith("Drive: cycles of 0.25 s (R = 20 steps)")
     assert "Ours @ 5 Hz every 0.25 s" in note and "Ours @ 1 Hz every 1.25 s" in note
+
+
+def test_a_drive_without_truth_gets_every_methods_estimates_from_its_first_fix(
+        model, params, tmp_path, monkeypatch):
+    from conftest import synthetic_drive
+    from jaxfuse.baselines import ekf, gnss
+
+    drive = synthetic_drive(31)
+    drive = drive._replace(truth=np.full_like(drive.truth, np.nan),
+                           initial_state=np.full_like(drive.initial_state, np.nan))
+    # Two baselines keep the compiles few; the learned filter runs at its three rates.
+    monkeypatch.setattr(evaluate, "baseline_methods", lambda *paths: {
+        "gnss": gnss.method(), "ekf_tuned": ekf.tuned_method(ekf.paper_params())})
+    csv = evaluate.estimate_without_truth(default_config(), model, params, drive, 100.0,
+                                          tmp_path, Path("unused"), Path("unused"))
+    table = np.genfromtxt(csv, delimiter=",", names=True)
+    first = int(np.flatnonzero(drive.gnss.available)[0])
+    assert table.size == (31 - first - 1) // 10 * 10
+    np.testing.assert_allclose(table["t"], 100.0 + 0.2 * (first + 2 + np.arange(table.size)),
+                               rtol=0, atol=1e-6)
+    for key in ("ekf_tuned", "ours_5hz", "ours_1hz"):
+        assert all(np.isfinite(table[f"{key}_{c}"]).all() for c in "x y v psi".split())
+        error = np.hypot(table[f"{key}_x"][0] - drive.gnss.z[first, 0],
+                         table[f"{key}_y"][0] - drive.gnss.z[first, 1])
+        assert error < 5.0  # one cycle on from the fix it started at, at 8 to 10 m/s
+    assert "no truth, so no error is computed" in (tmp_path / "table.md").read_text()
+    assert (tmp_path / "trajectories.png").stat().st_size > 10_000
+
+
+def default_config():
+    from configs import default
+
+    return default.get_config()

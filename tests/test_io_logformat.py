@@ -500,12 +500,21 @@ def test_an_imu_far_below_the_grid_rate_is_refused(tmp_path, interval):
         read_drive(tmp_path)
 
 
-def test_a_chassis_far_below_the_grid_rate_is_refused(tmp_path):
+def test_a_chassis_bus_at_10_hz_is_read_and_a_slower_one_refused(tmp_path):
     drive = synthetic_drive(num_cycles=20, r=20)
     write_drive(drive, tmp_path)
     lines = (tmp_path / "chassis.csv").read_text().splitlines()
     (tmp_path / "chassis.csv").write_text("\n".join(lines[:1] + lines[1::10]) + "\n")  # 10 Hz
-    with pytest.raises(ValueError, match=r"chassis.csv: column t: .* got 10 Hz"):
+    read = read_log(tmp_path)
+    speed = schema.CHASSIS_SPEED
+    written_t = np.cumsum(drive.frames.dt.astype(np.float64))
+    np.testing.assert_allclose(read.drive.frames.chassis[:, speed],
+                               np.interp(read.info.step_times, written_t,
+                                         drive.frames.chassis[:, speed]),
+                               atol=0.1)  # the synthetic speed's 0.02 m/s noise, smoothed
+    (tmp_path / "chassis.csv").write_text("\n".join(lines[:1] + lines[1::20]) + "\n")  # 5 Hz
+    with pytest.raises(ValueError, match=r"chassis.csv: column t: expected samples at 10 Hz "
+                                         r"or more .* got 5 Hz"):
         read_drive(tmp_path)
 
 

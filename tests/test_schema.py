@@ -47,6 +47,44 @@ def test_split_windows_start_each_window_from_the_truth_before_it(drive):
         schema.split_windows(drive, 210)
 
 
+def _without_truth(drive, psi_reported=True, latency=0.0):
+    z = drive.gnss.z.copy()
+    if not psi_reported:
+        z[:, 3] = np.nan
+    gnss = drive.gnss._replace(z=z, latency=np.full_like(drive.gnss.latency, latency))
+    return drive._replace(gnss=gnss, truth=np.full_like(drive.truth, np.nan),
+                          initial_state=np.full_like(drive.initial_state, np.nan))
+
+
+def test_a_drive_without_truth_starts_at_its_first_fix_moved_on_by_its_latency(drive):
+    started, first = schema.start_from_fixes(_without_truth(drive, latency=0.1))
+    assert first == int(np.flatnonzero(drive.gnss.available)[0])
+    x, y, v, psi = drive.gnss.z[first]
+    np.testing.assert_allclose(started.initial_state,
+                               [x + 0.1 * v * np.cos(psi), y + 0.1 * v * np.sin(psi), v, psi],
+                               rtol=1e-5, atol=1e-5)
+    assert started.gnss.z.shape[0] == 30 - first - 1
+    np.testing.assert_array_equal(started.frames.imu, drive.frames.imu[(first + 1) * 20 :])
+
+
+@pytest.mark.parametrize("reversing", [False, True])
+def test_without_a_reported_heading_the_start_takes_the_direction_to_a_fix_30_m_on(reversing):
+    drive = synthetic_drive(num_cycles=30, seed=9, reversing=reversing)
+    started, first = schema.start_from_fixes(_without_truth(drive, psi_reported=False))
+    true_heading = drive.truth[(first + 1) * 20 - 1, 3]
+    # Two fixes with 1 m of noise, 30 m apart on a turning drive, the gyro's turn taken off.
+    error = np.angle(np.exp(1j * (started.initial_state[3] - true_heading)))
+    assert abs(error) < 0.12
+
+
+def test_a_drive_without_truth_or_a_heading_to_start_from_is_refused(drive):
+    standing = _without_truth(drive, psi_reported=False)
+    z = standing.gnss.z.copy()
+    z[:, :2] = 5.0  # every fix at one place: no direction to take
+    with pytest.raises(ValueError, match="gnss: expected a usable fix"):
+        schema.start_from_fixes(standing._replace(gnss=standing.gnss._replace(z=z)))
+
+
 def test_a_gnss_speed_the_chassis_contradicts_is_dropped():
     z = np.zeros((4, 4), np.float32)
     z[:, 2] = [1.2, 1.2, 10.3, np.nan]  # unsigned while reversing; agreeing; agreeing; none

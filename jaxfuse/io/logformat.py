@@ -89,10 +89,12 @@ was expected and what was found:
   the drive (reference above 1 m/s, at least 10 samples) its median ratio to the GNSS
   speed, the truth speed or the other chassis speeds (wheels for ``speed``, ``speed``
   for a wheel) lies in [3.0, 4.3], about the 3.6 of km/h to m/s;
-* an IMU or chassis stream sampled below :data:`MIN_RATE_FRACTION` of the prediction
-  grid's rate (a 5 Hz IMU, say): interpolating it onto the grid would invent the motion
-  between its samples, so it is refused rather than silently smoothed (set ``rate_hz``
-  in meta.json to a rate the streams support);
+* an IMU stream sampled below :data:`MIN_RATE_FRACTION` of the prediction grid's rate
+  (a 5 Hz IMU, say), or a chassis stream below :data:`CHASSIS_MIN_RATE_HZ` (its channels
+  follow the car's motion, slower than 2 Hz, so a 10 to 50 Hz bus interpolates well):
+  interpolating it onto the grid would invent the motion between its samples, so it is
+  refused rather than silently smoothed (set ``rate_hz`` in meta.json to a rate the
+  streams support);
 * IMU or chassis channels in another frame convention where the drive shows it plainly
   (:func:`_check_frames`): a median az below half of g (z down, as NED and FRD IMUs
   have it, or gravity on another axis), a gz or chassis ``yaw_rate`` whose turns run
@@ -194,7 +196,12 @@ GNSS_OPTIONAL_COLUMNS = ("available", "environment", "latency")
 TRUTH_COLUMNS = ("t", *STATE_NAMES)
 _INT_COLUMNS = ("solution_type", "available", "environment")
 
-MIN_RATE_FRACTION = 0.45  # of the grid's rate: slower IMU or chassis streams are refused
+MIN_RATE_FRACTION = 0.45  # of the grid's rate: slower IMU streams are refused
+# Chassis channels (speeds, steering, the ESC's filtered accelerations and yaw rate) carry
+# the car's motion, whose bandwidth is below ~2 Hz; many buses send them at 10 to 50 Hz.
+# Three city drives' 50 Hz chassis thinned to 10 Hz and interpolated: position RMSE 3.142
+# against 3.143 m (learned filter), 2.187 against 2.188 m (tuned EKF). Slower is refused.
+CHASSIS_MIN_RATE_HZ = 10.0
 KMH_PER_MS = 3.6
 _KMH_RATIO = (3.0, 4.3)  # a speed column this many times its reference reads km/h
 _MOVING_SPEED = 1.0  # m/s: reference speeds above it are the moving part of the drive
@@ -598,16 +605,15 @@ def _check_gnss(file: Path, table: dict[str, np.ndarray]) -> np.ndarray:
     return available
 
 
-def _check_rate(file: Path, t: np.ndarray, grid_rate: float) -> None:
-    """Refuse an IMU or chassis stream far slower than the prediction grid's rate, Hz."""
+def _check_rate(file: Path, t: np.ndarray, minimum_hz: float, why: str) -> None:
+    """Refuse a stream sampled below ``minimum_hz`` (``why``: what that minimum is)."""
     if t.size < 2:
         return
     interval = float(np.median(np.diff(t)))
     rate = 1.0 / interval
-    if rate < MIN_RATE_FRACTION * grid_rate:
+    if rate < minimum_hz:
         raise ValueError(
-            f"{file}: column t: expected samples at {MIN_RATE_FRACTION * grid_rate:.3g} Hz or "
-            f"more ({MIN_RATE_FRACTION:g} of the {grid_rate:.3g} Hz prediction grid), got "
+            f"{file}: column t: expected samples at {minimum_hz:.3g} Hz or more ({why}), got "
             f"{rate:.3g} Hz (median interval {1e3 * interval:.4g} ms): interpolating it "
             f"onto the grid would invent the motion between samples (resample it upstream, "
             f"or set rate_hz in meta.json to a rate the streams support)"
@@ -961,8 +967,10 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
     else:  # the log's own grid: its own rate
         grid_rate = 1.0 / float(np.median(np.diff(np.concatenate([[grid.initial_time],
                                                                   grid.step_times]))))
-    _check_rate(files["imu"], imu["t"], grid_rate)
-    _check_rate(files["chassis"], chassis["t"], grid_rate)
+    _check_rate(files["imu"], imu["t"], MIN_RATE_FRACTION * grid_rate,
+                f"{MIN_RATE_FRACTION:g} of the {grid_rate:.3g} Hz prediction grid")
+    _check_rate(files["chassis"], chassis["t"], CHASSIS_MIN_RATE_HZ,
+                "the chassis' channels follow the car's motion, slower than 2 Hz")
 
     steps = grid.step_times
     imu_samples = fill_missing(
