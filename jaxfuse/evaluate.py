@@ -293,12 +293,16 @@ def evaluate_real_drive(config, model, params, drive: schema.Drive, name: str, o
     """A real drive (no batch axis), whole and in 20 s windows: the report of
     :func:`evaluate_and_report` under the split names ``name`` and ``name + "_20s"``."""
     start = time.perf_counter()
+    drive = schema.from_first_truth(drive)
     drive = schema.trim_epochs(drive, int(np.lcm.reduce(list(RATE_FACTORS.values()))))
     whole = jax.tree.map(lambda a: np.asarray(a)[None], drive)
     dt = float(np.median(drive.frames.dt))
     window = round(WINDOW_S / dt)
     r = schema.predictions_per_update(drive)
-    data = {name: whole, f"{name}_20s": schema.split_windows(drive, window - window % r)}
+    windows = schema.split_windows(drive, window - window % r)
+    # A window that would start inside a truth gap has no start to give the filters.
+    started = np.isfinite(windows.initial_state).all(axis=-1)
+    data = {name: whole, f"{name}_20s": jax.tree.map(lambda a: a[started], windows)}
     all_metrics, all_results = evaluate(model, params, ekf_params_path, agrobot_dir, data)
     table = write_report(all_metrics, all_results, Path(out_dir), trip_name=name,
                          preface=cycle_note(drive))

@@ -5,7 +5,8 @@ Which estimate is scored at each frame
 A method returns, per cycle, R predicted states and one updated state. Frame k of cycle n
 is scored with ``predicted[n, k]`` for k < R - 1 and with ``updated[n]`` at the cycle's
 last frame, the epoch's own step (the estimate a consumer has once the epoch is fused):
-see :func:`frame_estimates`. All errors are over all frames of all segments.
+see :func:`frame_estimates`. All errors are over all frames of all segments whose truth
+is finite (a log's reference dropouts are not scored).
 
 Errors
 ------
@@ -102,6 +103,9 @@ def _rmse(error: np.ndarray) -> float:
 
 def _summary(errors: dict[str, np.ndarray], has_heading: bool, per_environment: dict):
     position = errors["position"]
+    if position.size == 0:
+        raise ValueError("truth: expected at least one frame with a finite truth to score, "
+                         "got none")
     return Metrics(
         position_rmse=_rmse(position),
         speed_rmse=_rmse(errors["speed"]),
@@ -133,11 +137,13 @@ def compute_metrics(estimates, drive: schema.Drive, has_heading: bool = True) ->
     estimate = frame_estimates(estimates.predicted, estimates.updated)
     errors = frame_errors(estimate, drive.truth)
     environment = frame_environment(drive.environment, r)
+    # Frames where the reference has a dropout (a log's truth gaps) are not scored.
+    scored = np.isfinite(np.asarray(drive.truth, np.float64)).all(axis=-1)
     per_environment = {}
     for env in schema.Environment:
-        where = environment == env
+        where = (environment == env) & scored
         if where.any():
             sub = {k: v[where] for k, v in errors.items()}
             per_environment[env.name.lower()] = _summary(sub, has_heading, {})
-    flat = {k: v.ravel() for k, v in errors.items()}
+    flat = {k: v[scored] for k, v in errors.items()}
     return _summary(flat, has_heading, per_environment)

@@ -441,6 +441,31 @@ def split_windows(drive: Drive, num_steps: int) -> Drive:
     )
 
 
+def from_first_truth(drive: Drive) -> Drive:
+    """A drive (no batch axis) whose truth starts late (a log's reference still
+    initialising) from the first cycle whose preceding step has a finite truth, started
+    there; unchanged if its initial state is finite.
+
+    Raises:
+      ValueError: no cycle boundary has a finite truth.
+    """
+    if np.isfinite(drive.initial_state).all():
+        return drive
+    r = predictions_per_update(drive)
+    boundaries = np.isfinite(np.asarray(drive.truth)[r - 1 :: r]).all(axis=-1)
+    if not boundaries[:-1].any():
+        raise ValueError("truth: expected a finite truth at a cycle boundary to start the "
+                         "filters from, got none")
+    n = int(np.argmax(boundaries)) + 1
+    return Drive(
+        frames=SensorFrames(*(np.asarray(a)[n * r :] for a in drive.frames)),
+        gnss=GnssEpochs(*(np.asarray(a)[n:] for a in drive.gnss)),
+        truth=np.asarray(drive.truth)[n * r :],
+        initial_state=np.asarray(drive.truth)[n * r - 1],
+        environment=np.asarray(drive.environment)[n:],
+    )
+
+
 # How far apart two fixes must lie for their direction to stand in for the start's heading
 # where the receiver reports none: two metre-level fixes' errors then turn it by ~3 deg.
 START_BASELINE_M = 30.0

@@ -665,3 +665,24 @@ def test_a_heading_in_another_convention_is_refused(tmp_path, table, edit, found
     pattern = rf"{table}\.csv: column psi: expected the ENU yaw.*{found}"
     with pytest.raises(ValueError, match=pattern):
         read_drive(folder)
+
+
+def test_a_truth_with_dropouts_is_read_with_gaps_where_it_has_no_rows(tmp_path):
+    drive = synthetic_drive(num_cycles=30, r=20)
+    write_drive(drive, tmp_path)
+    lines = (tmp_path / "truth.csv").read_text().splitlines()
+    header = lines[0].split(",")
+    nan_cells = [",".join(c if h == "t" else "nan"
+                          for h, c in zip(header, line.split(","), strict=True))
+                 for line in lines[101:151]]  # 0.5 s of NaN rows from data row 101
+    kept = lines[:101] + nan_cells + lines[151:301] + lines[361:]  # then 0.6 s of no rows
+    (tmp_path / "truth.csv").write_text("\n".join(kept) + "\n")
+    with pytest.warns(schema.InputWarning, match=r"truth.csv: 50 row\(s\) with nan .* data "
+                                                 r"row 101"):
+        read = read_drive(tmp_path)
+    missing = ~np.isfinite(read.truth).all(axis=1)
+    # Data row 1 is the initial state's; data row k is step k - 2.
+    expected = np.zeros(600, bool)
+    expected[99:149] = expected[299:359] = True
+    np.testing.assert_array_equal(missing, expected)
+    np.testing.assert_array_equal(read.truth[~missing], drive.truth[~expected])

@@ -12,6 +12,7 @@ from jaxfuse.io.resample import (
     make_grid,
     model_cycle,
     thin_fixes,
+    truth_gaps,
 )
 
 
@@ -69,3 +70,11 @@ def test_thin_fixes_keeps_every_kth_and_restarts_after_an_outage():
     kept = thin_fixes(times, 2, 0.125)
     np.testing.assert_array_equal(kept, [0, 2, 4, 6, 8, 10, 12, 14])
     np.testing.assert_array_equal(thin_fixes(times, 1, 0.125), np.arange(times.size))
+
+
+def test_truth_gaps_are_the_dropouts_of_the_reference_and_beyond_its_span():
+    t = np.concatenate([np.arange(0.0, 1.0, 0.01), np.arange(3.0, 4.0, 0.01)])  # 2 s out
+    times = np.array([-0.5, 0.0, 0.505, 0.99, 1.0, 2.0, 2.999, 3.0, 3.5, 3.99, 4.05, 9.0])
+    np.testing.assert_array_equal(
+        truth_gaps(times, t),
+        [True, False, False, False, True, True, True, False, False, False, False, True])

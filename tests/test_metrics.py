@@ -58,6 +58,19 @@ def test_rmse_over_all_frames_of_all_segments():
     np.testing.assert_allclose(m.per_environment["open_sky"].position_rmse, np.sqrt(1 / 6))
 
 
+def test_frames_where_the_truth_has_a_gap_are_not_scored():
+    drive = synthetic_drive(3, seed=1)
+    est = _estimates(drive.truth.reshape(3, 20, 4).copy(), drive.truth[19::20].copy())
+    est.predicted[1, :5, 0] += 4.0  # 4 m off on frames 20 to 24
+    truth = drive.truth.copy()
+    truth[20:22] = np.nan  # a reference dropout over two of them
+    m = metrics.compute_metrics(est, drive._replace(truth=truth))
+    assert m.num_frames == 58 and m.per_environment["open_sky"].num_frames == 58
+    np.testing.assert_allclose(m.position_rmse, np.sqrt(3 * 16 / 58), rtol=1e-5)
+    with pytest.raises(ValueError, match="truth: expected at least one frame"):
+        metrics.compute_metrics(est, drive._replace(truth=np.full_like(truth, np.nan)))
+
+
 def test_method_without_heading_reports_none():
     drive = synthetic_drive(3, seed=1)
     est = _estimates(drive.truth.reshape(3, 20, 4), drive.truth[19::20])

@@ -85,6 +85,20 @@ def test_a_drive_without_truth_or_a_heading_to_start_from_is_refused(drive):
         schema.start_from_fixes(standing._replace(gnss=standing.gnss._replace(z=z)))
 
 
+def test_a_truth_that_starts_late_starts_the_drive_at_its_first_cycle(drive):
+    assert schema.from_first_truth(drive) is drive
+    truth = drive.truth.copy()
+    truth[:50] = np.nan  # the reference still initialising for 2.5 cycles
+    late = schema.from_first_truth(
+        drive._replace(truth=truth, initial_state=np.full(4, np.nan, np.float32)))
+    np.testing.assert_array_equal(late.initial_state, drive.truth[59])
+    np.testing.assert_array_equal(late.truth, drive.truth[60:])
+    np.testing.assert_array_equal(late.gnss.z, drive.gnss.z[3:])
+    with pytest.raises(ValueError, match="truth: expected a finite truth"):
+        schema.from_first_truth(drive._replace(truth=np.full_like(truth, np.nan),
+                                               initial_state=np.full(4, np.nan)))
+
+
 def test_a_gnss_speed_the_chassis_contradicts_is_dropped():
     z = np.zeros((4, 4), np.float32)
     z[:, 2] = [1.2, 1.2, 10.3, np.nan]  # unsigned while reversing; agreeing; agreeing; none

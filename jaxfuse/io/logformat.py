@@ -41,7 +41,11 @@ Units and frames (SI throughout; the schema's, see :mod:`jaxfuse.schema`):
   (the fix's age at its ``t``, s, in [0, 1]; ``nan`` only on rows with ``available`` 0).
   Rows stay at their ``t``: the latency is data for the filters, which compare each fix
   with their prediction ``latency`` s before its epoch.
-* truth: ``x, y, v, psi`` as for gnss. Without it the drive's truth is NaN.
+* truth: ``x, y, v, psi`` as for gnss. Without it the drive's truth is NaN. A reference
+  system's dropouts, as rows with ``nan`` (left out, with an InputWarning) or as missing
+  rows, are gaps: the truth is NaN inside any interval above 3 times its median and
+  0.25 s (:func:`jaxfuse.io.resample.truth_gaps`), not interpolated across, and those
+  steps are not scored.
 
 ``meta.json`` keys: ``format`` ("jaxfuse-log"), ``version`` (1), ``frame`` and ``units``
 (informative), ``origin`` ({"lat_deg", "lon_deg", "alt_m"} or null), ``rate_hz`` (the
@@ -80,8 +84,8 @@ ImportError for a Parquet file without pyarrow) naming the file, the column and 
 was expected and what was found:
 
 * missing files and columns, cells that are not numbers, times that are not strictly
-  increasing, non-finite values in required columns (``t`` and every truth column; NaN
-  IMU and chassis samples are interpolated, see below), infinite values anywhere;
+  increasing, non-finite values in required columns (``t``; NaN IMU and chassis samples
+  are interpolated and NaN truth rows left out, see below), infinite values anywhere;
 * values out of physical range, which is how wrong units show (|speed| > 100 m/s
   suggests km/h, |angle| > 2 pi suggests degrees, a rate > 10 rad/s suggests deg/s, an
   acceleration > 100 m/s^2 suggests mm/s^2 or the like);
@@ -502,6 +506,22 @@ def _load_parquet(file: Path, wanted: tuple[str, ...]) -> tuple[list[str], dict[
             ) from error
         columns[c] = np.asarray(values.fill_null(np.nan).to_numpy(), np.float64)
     return header, columns
+
+
+def _truth_rows(file: Path, truth: dict[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+    """The truth's complete rows: a row with a NaN (a reference system's dropout) is left
+    out with an InputWarning, so the truth has a gap there that is not interpolated
+    (:func:`jaxfuse.io.resample.truth_gaps`) and not scored; None if no row is complete."""
+    complete = np.all([np.isfinite(truth[c]) for c in STATE_NAMES], axis=0)
+    if complete.all():
+        return truth
+    first = int(np.argmin(complete))
+    warnings.warn(f"{file}: {int((~complete).sum())} row(s) with nan (the first: data row "
+                  f"{first + 1}) left out: the truth has gaps there, which are not scored",
+                  InputWarning, stacklevel=3)
+    if complete.sum() < 2:
+        return None
+    return {c: values[complete] for c, values in truth.items()}
 
 
 def _read_table(
@@ -949,7 +969,8 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
     imu = _read_table(files["imu"], "imu", IMU_COLUMNS, ("t",))
     chassis = _read_table(files["chassis"], "chassis", CHASSIS_COLUMNS, ("t",))
     gnss = _read_table(files["gnss"], "gnss", GNSS_COLUMNS, ("t",), GNSS_OPTIONAL_COLUMNS)
-    truth = (_read_table(files["truth"], "truth", TRUTH_COLUMNS, TRUTH_COLUMNS)
+    truth = (_truth_rows(files["truth"], _read_table(files["truth"], "truth", TRUTH_COLUMNS,
+                                                     ("t",)))
              if "truth" in files else None)
     available = _check_gnss(files["gnss"], gnss)
     latency, latency_source, latency_value = _latency(meta, folder, files, gnss, available,

@@ -273,14 +273,39 @@ def resample_angle(t_new, t, angle) -> np.ndarray:
     return wrap_angle(np.interp(t_new, t, np.unwrap(np.asarray(angle, np.float64))))
 
 
+# A truth (reference system) interval longer than this many times its median, and than
+# TRUTH_GAP_MIN_S, is a dropout: the reference is not interpolated across it.
+TRUTH_GAP_FACTOR = 3.0
+TRUTH_GAP_MIN_S = 0.25
+
+
+def truth_gaps(times, t) -> np.ndarray:
+    """``[K]`` bool: the ``times`` that fall inside a dropout of a truth sampled at ``t``
+    (an interval above :data:`TRUTH_GAP_FACTOR` times the median and
+    :data:`TRUTH_GAP_MIN_S`), or outside its span by more than half that limit."""
+    times = np.asarray(times, np.float64)
+    t = np.asarray(t, np.float64)
+    intervals = np.diff(t)
+    limit = max(TRUTH_GAP_FACTOR * float(np.median(intervals)), TRUTH_GAP_MIN_S)
+    after = np.clip(np.searchsorted(t, times), 1, t.size - 1)
+    spanning = intervals[after - 1] > limit
+    on_a_sample = (t[after] == times) | (t[after - 1] == times)
+    outside = (times < t[0] - limit / 2) | (times > t[-1] + limit / 2)
+    return (spanning & ~on_a_sample & (times > t[0]) & (times < t[-1])) | outside
+
+
 def resample_truth(grid: Grid, t, state) -> np.ndarray:
-    """Truth [x, y, v, psi] at the initial time and every step, ``[T + 1, 4]`` float64."""
+    """Truth [x, y, v, psi] at the initial time and every step, ``[T + 1, 4]`` float64;
+    NaN inside the truth's dropouts (:func:`truth_gaps`), which are not interpolated."""
     times = np.concatenate([[grid.initial_time], grid.step_times])
     state = np.asarray(state, np.float64)
-    return np.concatenate(
+    resampled = np.concatenate(
         [resample(times, t, state[:, :3]), resample_angle(times, t, state[:, 3])[:, None]],
         axis=-1,
     )
+    if np.size(t) > 1:
+        resampled[truth_gaps(times, t)] = np.nan
+    return resampled
 
 
 def fix_rms(fix_t, fix_en, truth_t, truth_en, shifts) -> np.ndarray:
