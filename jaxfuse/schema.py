@@ -441,6 +441,18 @@ def split_windows(drive: Drive, num_steps: int) -> Drive:
     )
 
 
+def _from_cycle(drive: Drive, n: int, initial_state: np.ndarray) -> Drive:
+    """One drive (no batch axis) from its cycle ``n`` on, started at ``initial_state``."""
+    r = predictions_per_update(drive)
+    return Drive(
+        frames=SensorFrames(*(np.asarray(a)[n * r :] for a in drive.frames)),
+        gnss=GnssEpochs(*(np.asarray(a)[n:] for a in drive.gnss)),
+        truth=np.asarray(drive.truth)[n * r :],
+        initial_state=initial_state,
+        environment=np.asarray(drive.environment)[n:],
+    )
+
+
 def from_first_truth(drive: Drive) -> Drive:
     """A drive (no batch axis) whose truth starts late (a log's reference still
     initialising) from the first cycle whose preceding step has a finite truth, started
@@ -457,13 +469,7 @@ def from_first_truth(drive: Drive) -> Drive:
         raise ValueError("truth: expected a finite truth at a cycle boundary to start the "
                          "filters from, got none")
     n = int(np.argmax(boundaries)) + 1
-    return Drive(
-        frames=SensorFrames(*(np.asarray(a)[n * r :] for a in drive.frames)),
-        gnss=GnssEpochs(*(np.asarray(a)[n:] for a in drive.gnss)),
-        truth=np.asarray(drive.truth)[n * r :],
-        initial_state=np.asarray(drive.truth)[n * r - 1],
-        environment=np.asarray(drive.environment)[n:],
-    )
+    return _from_cycle(drive, n, np.asarray(drive.truth)[n * r - 1])
 
 
 # How far apart two fixes must lie for their direction to stand in for the start's heading
@@ -491,6 +497,8 @@ def start_from_fixes(drive: Drive) -> tuple[Drive, int]:
     fixes = np.flatnonzero(np.isfinite(z[:, :2]).all(axis=1))
     speed = np.asarray(drive.frames.chassis)[r - 1 :: r, CHASSIS_SPEED]
     for i, n in enumerate(fixes):
+        if n + 1 == z.shape[0]:
+            break  # the fix ends the drive: nothing is left to run
         psi = z[n, 3]
         if not np.isfinite(psi):
             away = np.linalg.norm(z[fixes[i + 1 :], :2] - z[n, :2], axis=1) >= START_BASELINE_M
@@ -510,16 +518,7 @@ def start_from_fixes(drive: Drive) -> tuple[Drive, int]:
         travelled = v * gnss.latency[n]
         state = np.array([z[n, 0] + travelled * np.cos(psi), z[n, 1] + travelled * np.sin(psi),
                           v, np.angle(np.exp(1j * psi))], np.float32)
-        keep = slice((n + 1) * r, None)
-        if n + 1 == z.shape[0]:
-            break  # the fix ends the drive: nothing is left to run
-        return Drive(
-            frames=SensorFrames(*(np.asarray(a)[keep] for a in drive.frames)),
-            gnss=GnssEpochs(*(a[n + 1 :] for a in gnss)),
-            truth=np.asarray(drive.truth)[keep],
-            initial_state=state,
-            environment=np.asarray(drive.environment)[n + 1 :],
-        ), int(n)
+        return _from_cycle(drive, int(n) + 1, state), int(n)
     raise ValueError(
         f"gnss: expected a usable fix with a position and a heading (its psi, or a later fix "
         f"at least {START_BASELINE_M:.0f} m away) to start from, as the drive has no truth; "
