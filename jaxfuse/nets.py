@@ -85,8 +85,10 @@ def matmul_dtype(dtype: str) -> dict:
     whose sums and outputs stay float32 (parameters are float32 either way).
 
     bfloat16 operands run on the bf16 matrix units of recent CPUs (AVX512-BF16, AMX) and
-    GPUs: on this machine MotionNet at paper sizes on 1,000 frames takes 0.31 ms in
-    bfloat16 against 1.03 ms in float32, one core.
+    GPUs: MotionNet at paper sizes on 1,000 frames took 0.31 ms in bfloat16 against
+    1.03 ms in float32 on one core of an Intel CPU with AMX, and on 2,000 frames 3.5
+    against 5.0 ms on one core of a Zen 4 EPYC (AVX512-BF16). On one cycle's 20 frames
+    it gains nothing on either (on the Zen 4, 0.18 against 0.13 ms).
     """
     if dtype not in FEATURE_DTYPES:
         raise ValueError(f"feature_dtype: expected one of {FEATURE_DTYPES}, got {dtype!r}")
