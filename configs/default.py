@@ -65,11 +65,12 @@ def get_loss_config() -> ml_collections.ConfigDict:
     loss.relative_weight = 1.0
     loss.validity_weight = 1.0
     loss.absolute_weight = 1.0
-    # Not in the paper: cross entropy of the gain against the validity labels (see
-    # jaxfuse.losses.gain_validity_loss); without it the gains collapse to a constant.
-    # Per component (x, y, v, psi). 0.3 on the position: at 1 it pulls the gains of
-    # metre-level receivers (whose fixes are rarely "valid" by the 1 m threshold, yet
-    # worth a small gain) below what the absolute loss wants. 0.03 on speed and heading:
+    # Not in the paper: cross entropy of the gain against a target (see
+    # jaxfuse.losses.gain_supervision_loss); without it the gains collapse to a constant.
+    # Per component (x, y, v, psi). 0.3 on the position: at 1, with the validity labels
+    # as targets, it pulled the gains of metre-level receivers (whose fixes are rarely
+    # "valid" by the 1 m threshold, yet worth a small gain) below what the absolute loss
+    # wants. 0.03 on speed and heading:
     # nearly every Doppler speed and course is "valid" by 0.5 m/s and 0.1 rad, so a
     # stronger pull drives those gains to 1 and the filter copies the noise the EKF
     # smooths; the absolute loss sets them, and the labels still push down wild ones.
@@ -77,6 +78,15 @@ def get_loss_config() -> ml_collections.ConfigDict:
     # course, 2 to 8 times too much once the gyro bias is learnt (README); wild courses
     # are the outlier features' and the recovery rule's to refuse.
     loss.gain_weight = (0.3, 0.3, 0.03, 0.0)
+    # The position gains' targets: "validity", the labels (1 for a fix within 1 m); or
+    # "one_step", the gain that would have put each update nearest the truth
+    # (jaxfuse.losses.one_step_position_gain), each epoch weighted by its innovation
+    # squared up to one_step_scale (m). one_step lowers the open-sky gains on city drives
+    # from 0.10-0.20 to 0.02-0.06, but over two seeds each its errors stayed within the
+    # spread between runs of validity's, better on some drive sets and worse on others
+    # (README, "Where the learned filter loses"), so the default stays the labels.
+    loss.gain_target = "validity"
+    loss.one_step_scale = 1.0
     return loss
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import chex
+import jax
 import jax.numpy as jnp
 import ml_collections
 import optax
@@ -25,7 +26,7 @@ class LossTerms(NamedTuple):
     relative: chex.Array  # sum_k d_k
     validity: chex.Array  # sum_n e_n
     absolute: chex.Array  # sum_n f_n
-    gain: chex.Array  # sum_n of gain_validity_loss, weighted (not in the paper's loss)
+    gain: chex.Array  # sum_n of gain_supervision_loss (not in the paper's loss)
 
 
 def _weighted_huber(error: chex.Array, weights: chex.Array, delta: float) -> chex.Array:
@@ -100,30 +101,73 @@ def validity_loss(logits: chex.Array, labels: chex.Array, available: chex.Array)
     return jnp.where(available, ce, 0.0)
 
 
-def gain_validity_loss(gain: chex.Array, labels: chex.Array, measured: chex.Array,
-                       weights: chex.Array | float = 1.0):
-    """Cross entropy of the gain w against the validity of each measured component.
+def gain_validity_targets(labels: chex.Array) -> chex.Array:
+    """Validity labels ``[N, 3]`` (position, speed, heading) as targets of the four gains
+    ``[N, 4]`` (x and y share the position's)."""
+    return jnp.stack([labels[:, 0], labels[:, 0], labels[:, 1], labels[:, 2]], axis=-1)
+
+
+def one_step_position_gain(x_pred: chex.Array, reference: chex.Array, z: chex.Array,
+                           truth: chex.Array, scale: float) -> tuple[chex.Array, chex.Array]:
+    """The position gain that would have put each update nearest the truth, and its weight.
+
+    With r = z - reference (the fix against the prediction at its measurement time, as the
+    update uses it) and d = truth - x_pred, the update x_pred + w r misses the truth by
+    |d - w r|, least at w* = d . r / |r|^2. That miss grows as |r|^2 (w - w*)^2, so each
+    epoch is weighted by min(|r|^2 / scale^2, 1): a cross entropy against w* with these
+    weights is least where w is the weighted mean of w* over alike inputs, which is the
+    least-squares gain for one step. w* is not clipped to [0, 1]: where d is mostly noise,
+    as for the large innovations of a canyon, half the w* fall below 0, and clipping them
+    would raise that mean to a large gain where the least-squares one is near 0. With a
+    target outside [0, 1] the cross entropy's gradient in the logit is still
+    weight (w - w*), bounded by |d| |r| / scale^2 (w is clipped to [1e-6, 1 - 1e-6]).
+
+    Args:
+      x_pred, reference, z, truth: ``[N, 4]`` the prediction at each epoch, the
+        prediction at its fix's measurement time, the z the update used (NaN: not
+        measured) and the true state at the epoch.
+      scale: m, the innovation at and above which an epoch has full weight.
+
+    Returns:
+      (w* ``[N]``, weight ``[N]`` in [0, 1]), without gradient; both 0 where the
+      position was not measured.
+    """
+    r = z[:, :2] - reference[:, :2]
+    measured = jnp.all(jnp.isfinite(r), axis=-1)
+    r = jnp.where(measured[:, None], r, 0.0)
+    squared = jnp.sum(r**2, axis=-1)
+    d = truth[:, :2] - x_pred[:, :2]
+    target = jnp.sum(d * r, axis=-1) / jnp.maximum(squared, 1e-12)
+    weight = jnp.minimum(squared / scale**2, 1.0)
+    return jax.lax.stop_gradient((jnp.where(measured, target, 0.0),
+                                  jnp.where(measured, weight, 0.0)))
+
+
+def gain_supervision_loss(gain: chex.Array, target: chex.Array,
+                          weight: chex.Array) -> chex.Array:
+    """Weighted cross entropy of the gains w = sigmoid(o) against targets.
 
     Not in the paper. On our simulator the end-to-end loss alone drives every gain to
     one constant near zero early in training (5 s from the truth, dead reckoning beats
     all but perfect fixes, and one accepted garbage fix costs as much as hundreds of good
-    ones), after which the saturated sigmoid no longer learns. Supervising w towards the
-    paper's own validity labels keeps the gain input-dependent; its weights per
-    component are ``config.loss.gain_weight`` (0 gives the paper's loss).
+    ones), after which the saturated sigmoid no longer learns: the cross entropy's
+    gradient in o is w - target, undamped by the sigmoid. Its targets
+    (``config.loss.gain_target``): the paper's validity labels for every component, or
+    for the position :func:`one_step_position_gain`.
 
     Args:
-      gain: ``[N, 4]`` w = sigmoid(o); labels: ``[N, 3]`` from :func:`validity_labels`
-        of the measurements the update used (position, speed, heading); measured:
-        ``[N, 4]`` bool, the components a measurement corrected; weights: ``[4]`` or a
-        scalar, each component's weight.
+      gain: ``[N, 4]``; target: ``[N, 4]``; weight: ``[N, 4]`` (0 where a component was
+        not measured) or broadcastable.
 
     Returns:
-      ``[N]`` the weighted sum over components, zero where nothing was measured.
+      ``[N]`` the weighted sum over components.
     """
-    target = jnp.stack([labels[:, 0], labels[:, 0], labels[:, 1], labels[:, 2]], axis=-1)
     w = jnp.clip(gain, 1e-6, 1.0 - 1e-6)
     ce = -(target * jnp.log(w) + (1.0 - target) * jnp.log1p(-w))
-    return (jnp.where(measured, ce, 0.0) * jnp.asarray(weights, jnp.float32)).sum(axis=-1)
+    return jnp.sum(jnp.asarray(weight, jnp.float32) * ce, axis=-1)
+
+
+GAIN_TARGETS = ("validity", "one_step")
 
 
 def absolute_loss(
@@ -157,12 +201,12 @@ def total_loss(
       drive: the segment (one, unbatched) with its truth.
       config: ``config.loss``: alpha, beta, huber_delta, validity_thresholds and the
         weights of the three terms (1, 1, 1 in the paper) and of the gain supervision.
-      gain: ``[N, 4]`` the filter's gains, for :func:`gain_validity_loss` (None: 0).
+      gain: ``[N, 4]`` the filter's gains, for :func:`gain_supervision_loss` (None: 0).
       start_state: ``[4]`` the state the filter started from, if not the truth
         ``drive.initial_state`` (training starts it off the truth).
       measurement: ``[N, 4]`` the z each update used (the filter's output; NaN where
-        nothing was measured), whose validity the gains are supervised on; default: the
-        fixes, on usable epochs.
+        nothing was measured), on which the gains are supervised; default: the fixes, on
+        usable epochs.
 
     Returns:
       :class:`LossTerms`.
@@ -187,9 +231,9 @@ def total_loss(
     f = absolute_loss(outputs_updated, truth_at_epochs, config.beta, config.huber_delta)
     if measurement is None:
         measurement = jnp.where(usable[:, None], drive.gnss.z, jnp.nan)
-    g = jnp.zeros(()) if gain is None else gain_validity_loss(
-        gain, validity_labels(measurement, truth_at_fixes, config.validity_thresholds),
-        jnp.isfinite(measurement), config.gain_weight).sum()
+    g = jnp.zeros(()) if gain is None else _gain_term(
+        gain, measurement, outputs_predicted, cycle_start, drive, truth_at_fixes,
+        truth_at_epochs, config)
     relative, validity, absolute = d.sum(), e.sum(), f.sum()
     total = (
         config.relative_weight * relative
@@ -198,3 +242,26 @@ def total_loss(
         + g
     )
     return LossTerms(total, relative, validity, absolute, g)
+
+
+def _gain_term(gain, measurement, outputs_predicted, cycle_start, drive, truth_at_fixes,
+               truth_at_epochs, config) -> chex.Array:
+    """The gain supervision of one segment, summed (see :func:`total_loss`)."""
+    labels = validity_labels(measurement, truth_at_fixes, config.validity_thresholds)
+    target = gain_validity_targets(labels)
+    weight = jnp.where(jnp.isfinite(measurement), jnp.asarray(config.gain_weight, jnp.float32),
+                       0.0)
+    if config.gain_target == "one_step":
+        num_cycles, r, _ = outputs_predicted.shape
+        reference = schema.state_at_fix(cycle_start, outputs_predicted,
+                                        drive.frames.dt.reshape(num_cycles, r),
+                                        drive.gnss.latency)
+        one_step, epoch_weight = one_step_position_gain(
+            outputs_predicted[:, -1], reference, measurement, truth_at_epochs,
+            config.one_step_scale)
+        target = target.at[:, :2].set(one_step[:, None])
+        weight = weight.at[:, :2].multiply(epoch_weight[:, None])
+    elif config.gain_target != "validity":
+        raise ValueError(f"loss.gain_target: expected one of {GAIN_TARGETS}, got "
+                         f"{config.gain_target!r}")
+    return gain_supervision_loss(gain, target, weight).sum()

@@ -120,14 +120,17 @@ def test_the_check_covers_latency_and_the_geometry_gate():
     assert not tr.check_cycles(latency=0.0).gnss.latency.any()
 
 
-@pytest.mark.parametrize("latency", LATENCIES)
-def test_loss_and_gradient_agree_with_jaxfuse(model, params, latency):
+@pytest.mark.parametrize(("latency", "gain_target"),
+                         [(latency, "one_step") for latency in LATENCIES]
+                         + [(LATENCIES[-1], "validity")])
+def test_loss_and_gradient_agree_with_jaxfuse(model, params, latency, gain_target):
     """Loss terms and the gradient on an un-augmented batch, some of whose fixes deny
     their geometry (the validity term counts usable epochs only; the gain term the
     measured components, the chassis speed included), labelled against the truth at
-    each fix's measurement time."""
+    each fix's measurement time, with either target of the position's gains."""
     batch = tr.with_receiver_flags(synthetic_drive(num_cycles=6, batch=3), latency)
     loss_config = tiny.get_config().loss
+    loss_config.gain_target = gain_target
     report = tr.check_loss_equality(model, params, loss_config, batch)
     worst = {name: d["rel"] for name, d in report.items() if d["rel"] > TOLERANCE}
     assert not worst, tr.format_report(report)

@@ -5,11 +5,11 @@ the config's weights. The validity term counts the usable epochs only (``schema.
 a message whose flags do not deny its geometry) and labels each fix against the truth
 when it was measured (``schema.fix_truth``); the gain term supervises each gain on the
 validity of the measurement its update used (the fix's components, or the chassis speed),
-per measured component. The step is the
-filter in training mode (dropout on), the loss, backward, global-norm clipping and AdamW
-with the warm-up cosine schedule of ``training.make_optimizer``. jaxfuse's trainer also
-randomises the receiver's reports (``jaxfuse.augment``) before each step; this step does
-not, so compare it with ``training.make_train_step(..., augment_config=None)``.
+per measured component, or the position's on the one-step gain (``loss.gain_target``).
+The step is the filter in training mode (dropout on), the loss, backward, global-norm
+clipping and AdamW with the warm-up cosine schedule of ``training.make_optimizer``.
+jaxfuse's trainer also randomises the receiver's reports (``jaxfuse.augment``) before each
+step; this step does not, so compare it with ``training.make_train_step(..., augment_config=None)``.
 """
 
 from __future__ import annotations
@@ -99,15 +99,22 @@ def segment_losses(out: jf.FilterOutputs, drive: schema.Drive, config,
         state_difference(out.updated, truth_at_epochs), config.beta, config.huber_delta
     ).sum(-1)
 
-    # The labels are comparisons: no gradient flows through the measurement.
+    # The targets are comparisons: no gradient flows through them.
     measurement = out.measurement.detach()
     measured_labels = validity_labels(measurement, truth_at_fixes, config.validity_thresholds)
     target = torch.stack([measured_labels[..., 0], measured_labels[..., 0],
                           measured_labels[..., 1], measured_labels[..., 2]], -1)
+    gain_weight = torch.as_tensor(config.gain_weight, dtype=target.dtype).broadcast_to(4)
+    weight = torch.where(torch.isfinite(measurement), gain_weight, 0.0)
+    if config.gain_target == "one_step":
+        one_step, epoch_weight = one_step_position_gain(
+            out.predicted.detach(), cycle_start.detach(), measurement, truth_at_epochs,
+            drive, config.one_step_scale)
+        target = torch.cat([one_step[..., None].expand(*one_step.shape, 2), target[..., 2:]], -1)
+        weight = torch.cat([weight[..., :2] * epoch_weight[..., None], weight[..., 2:]], -1)
     w = torch.clamp(out.gain, 1e-6, 1.0 - 1e-6)
     gain_ce = -(target * torch.log(w) + (1.0 - target) * torch.log1p(-w))
-    gain_weight = torch.as_tensor(config.gain_weight, dtype=gain_ce.dtype).broadcast_to(4)
-    gain = (torch.where(torch.isfinite(measurement), gain_ce, 0.0) * gain_weight).sum((-2, -1))
+    gain = (weight * gain_ce).sum((-2, -1))
     total = (
         config.relative_weight * relative
         + config.validity_weight * validity
@@ -115,6 +122,23 @@ def segment_losses(out: jf.FilterOutputs, drive: schema.Drive, config,
         + gain
     )
     return losses.LossTerms(total, relative, validity, absolute, gain)
+
+
+def one_step_position_gain(predicted, cycle_start, measurement, truth_at_epochs,
+                           drive: schema.Drive, scale: float):
+    """``losses.one_step_position_gain`` of each epoch, with the reference the update used
+    (the prediction at the fix's measurement time): (w* ``[B, N]``, weight ``[B, N]``)."""
+    batch, num_cycles, r, _ = predicted.shape
+    reference = state_at_fix(cycle_start, predicted,
+                             drive.frames.dt.reshape(batch, num_cycles, r), drive.gnss.latency)
+    innovation = measurement[..., :2] - reference[..., :2]
+    measured = torch.isfinite(innovation).all(-1)
+    innovation = torch.where(measured[..., None], innovation, 0.0)
+    squared = (innovation**2).sum(-1)
+    d = truth_at_epochs[..., :2] - predicted[:, :, -1, :2]
+    target = (d * innovation).sum(-1) / torch.clamp_min(squared, 1e-12)
+    weight = torch.clamp_max(squared / scale**2, 1.0)
+    return torch.where(measured, target, 0.0), torch.where(measured, weight, 0.0)
 
 
 def drive_cycles(drive: schema.Drive) -> schema.Cycles:
