@@ -26,7 +26,8 @@ class LossTerms(NamedTuple):
     relative: chex.Array  # sum_k d_k
     validity: chex.Array  # sum_n e_n
     absolute: chex.Array  # sum_n f_n
-    gain: chex.Array  # sum_n of gain_supervision_loss (not in the paper's loss)
+    gain: chex.Array  # sum_n of gain_supervision_loss (not in the paper's loss; below 0
+    # where one-step targets fall outside [0, 1])
 
 
 def _weighted_huber(error: chex.Array, weights: chex.Array, delta: float) -> chex.Array:
