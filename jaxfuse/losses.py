@@ -121,7 +121,8 @@ def one_step_position_gain(x_pred: chex.Array, reference: chex.Array, z: chex.Ar
     as for the large innovations of a canyon, half the w* fall below 0, and clipping them
     would raise that mean to a large gain where the least-squares one is near 0. With a
     target outside [0, 1] the cross entropy's gradient in the logit is still
-    weight (w - w*), bounded by |d| |r| / scale^2 (w is clipped to [1e-6, 1 - 1e-6]).
+    weight (w - w*), whose w* part is at most |d| |r| / scale^2 below the scale and
+    |d| / |r| above it (w is clipped to [1e-6, 1 - 1e-6]).
 
     Args:
       x_pred, reference, z, truth: ``[N, 4]`` the prediction at each epoch, the
