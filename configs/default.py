@@ -82,8 +82,8 @@ def get_loss_config() -> ml_collections.ConfigDict:
     # "one_step", the gain that would have put each update nearest the truth
     # (jaxfuse.losses.one_step_position_gain), each epoch weighted by its innovation
     # squared up to one_step_scale (m). one_step lowers the open-sky gains on city drives
-    # from 0.10-0.20 to 0.02-0.06, but over two seeds each its errors stayed within the
-    # spread between runs of validity's, better on some drive sets and worse on others
+    # from 0.10-0.20 to 0.02-0.06, but over two seeds of each target its errors stayed
+    # within the spread between runs, better on some drive sets and worse on others
     # (README, "Where the learned filter loses"), so the default stays the labels.
     loss.gain_target = "validity"
     loss.one_step_scale = 1.0

@@ -166,7 +166,9 @@ def gain_supervision_loss(gain: chex.Array, target: chex.Array,
     """
     w = jnp.clip(gain, 1e-6, 1.0 - 1e-6)
     ce = -(target * jnp.log(w) + (1.0 - target) * jnp.log1p(-w))
-    return jnp.sum(jnp.asarray(weight, jnp.float32) * ce, axis=-1)
+    weight = jnp.broadcast_to(jnp.asarray(weight, jnp.float32), ce.shape)
+    # Masked, not only weighted: an unmeasured component's gain must not reach the sum.
+    return jnp.sum(jnp.where(weight > 0, weight * ce, 0.0), axis=-1)
 
 
 GAIN_TARGETS = ("validity", "one_step")
