@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 COMMANDS = ("train", "jaxfuse.evaluate", "jaxfuse.simulate", "jaxfuse.baselines.fit_ekf",
             "jaxfuse.baselines.agrobot", "jaxfuse.baselines.table")
 BENCHMARKS = ("long_drive", "simulate_speed", "latency", "throughput", "log_training",
-              "fault_oracle", "ekf_known_start", "city_drives", "gyro_bias")
+              "fault_oracle", "ekf_known_start", "city_drives", "cold_starts")
 TORCH = importlib.util.find_spec("torch") is not None
 
 
