@@ -30,8 +30,8 @@ def get_model_config() -> ml_collections.ConfigDict:
     # shipped run 29. A leaky unit still passes a gradient, which Adam scales up: five of
     # six leaky runs had their validation loss below 700 by step 400 (the shipped ReLU run
     # by step 700; two collapsed ones never). But full main jobs with 0.01 came out worse
-    # than with ReLU for both seeds tried (README, "Where the learned filter loses, and
-    # where it wins"). configs/ablation.py uses 0.01.
+    # than with ReLU for both seeds tried (docs/experiments.md, "Where the learned filter
+    # loses, and where it wins"). configs/ablation.py uses 0.01.
     m.fusion_encoder_negative_slope = 0.0
     # Operand dtype of the matmuls that read the inputs alone (MotionNet, MeasurementNet's
     # dense layers, FusionNet's window block): "bfloat16" runs them on the bf16 matrix units
@@ -84,7 +84,8 @@ def get_loss_config() -> ml_collections.ConfigDict:
     # squared up to one_step_scale (m). one_step lowers the open-sky gains on city drives
     # from 0.10-0.20 to 0.02-0.06, but over two seeds of each target its errors stayed
     # within the spread between runs, better on some drive sets and worse on others
-    # (README, "Where the learned filter loses"), so the default stays the labels.
+    # (docs/experiments.md, "Where the learned filter loses"), so the default stays the
+    # labels.
     loss.gain_target = "validity"
     loss.one_step_scale = 1.0
     return loss
