@@ -217,6 +217,15 @@ def test_fit_reduces_the_loss_and_is_reproducible():
     assert history[-1][1] < history[0][1]
 
 
+def test_ekf_loss_config_takes_the_baselines_huber_delta():
+    config = default.get_config()
+    config.baselines.ekf_huber_delta = 0.5
+    loss = fit_ekf.ekf_loss_config(config)
+    assert loss.huber_delta == 0.5
+    assert config.loss.huber_delta == default.get_loss_config().huber_delta  # untouched
+    assert tuple(loss.beta) == tuple(config.loss.beta)
+
+
 def test_params_round_trip_through_json(tmp_path):
     params = ekf.tuned_initial_params()
     path = str(tmp_path / "ekf.json")

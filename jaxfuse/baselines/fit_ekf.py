@@ -4,8 +4,9 @@
 
 The EKF is differentiable JAX, so its noise parameters are fitted like a network: Adam
 (optax, cosine-decayed rate) on the learned model's absolute loss (``eq:loss_abs``,
-:func:`jaxfuse.losses.absolute_loss` with ``config.loss.beta`` and ``huber_delta``) of the
-EKF's updates against the truth at each epoch, averaged over epochs and segments. The
+:func:`jaxfuse.losses.absolute_loss` with ``config.loss.beta``, and the EKF's own Huber delta
+``config.baselines.ekf_huber_delta``: :func:`ekf_loss_config`) of the EKF's updates against
+the truth at each epoch, averaged over epochs and segments. The
 hard gate has no gradient, so fitting uses the soft gate of :mod:`jaxfuse.baselines.ekf`
 (``gate_softness``); evaluation uses the hard one. Fitted: the process noise, the fallback
 std (for receivers reporting none), the chassis-speed stand-in's std, the floor and
@@ -47,6 +48,15 @@ class FitSettings(NamedTuple):
     learning_rate: float = 0.05
     gate_softness: float = 1.0
     seed: int = 0
+
+
+def ekf_loss_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """A copy of ``config.loss`` with the tuned EKF's Huber delta
+    (``config.baselines.ekf_huber_delta``): the delta that fits the EKF best is not the
+    learned filter's (README, "Where this reimplementation departs from the paper")."""
+    loss = config.loss.copy_and_resolve_references()
+    loss.huber_delta = config.baselines.ekf_huber_delta
+    return loss
 
 
 def make_loss(loss_config: ml_collections.ConfigDict, gate_softness: float | None):
@@ -155,12 +165,13 @@ def main(argv):
     else:
         drives = [load_split(config.data, split, cli.CACHE_DIR.value, cli.SEGMENTS.value)
                   for split in ("train_long", "train_short")]
-    params, history = fit(drives, config.loss, settings)
+    loss_config = ekf_loss_config(config)
+    params, history = fit(drives, loss_config, settings)
     for step_, value in history:
         print(f"step {step_:4d}  loss {value:.4f}")
     evaluation = drives[0]
-    before = float(jax.jit(make_loss(config.loss, None))(ekf.paper_params(), evaluation))
-    after = float(jax.jit(make_loss(config.loss, None))(params, evaluation))
+    before = float(jax.jit(make_loss(loss_config, None))(ekf.paper_params(), evaluation))
+    after = float(jax.jit(make_loss(loss_config, None))(params, evaluation))
     print(f"hard-gate loss on train_long: paper {before:.4f}, tuned {after:.4f}")
     metadata = {
         "settings": settings._asdict(), "loss": history, "wall_s": time.time() - start,

@@ -186,7 +186,7 @@ def prepare_baselines(
         if need_ekf:
             start = time.perf_counter()
             settings = fit_ekf.FitSettings(steps=b.ekf_fit_steps, seed=config.seed)
-            params, history = fit_ekf.fit(drives, config.loss, settings)
+            params, history = fit_ekf.fit(drives, fit_ekf.ekf_loss_config(config), settings)
             ekf.save_params(params, ekf_path, {"loss": history, "settings": settings._asdict(),
                                                "wall_s": time.perf_counter() - start})
             print(f"Fitted the tuned EKF in {time.perf_counter() - start:.0f} s -> {ekf_path}")
