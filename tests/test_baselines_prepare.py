@@ -21,8 +21,8 @@ def _config():
     config = ml_collections.ConfigDict()
     config.seed = 0
     config.loss = default.get_loss_config()
-    config.baselines = ml_collections.ConfigDict(
-        dict(ekf_fit_steps=2, agrobot_steps=2, agrobot_max_windows=16))
+    config.baselines = default.get_baselines_config()
+    config.baselines.update(ekf_fit_steps=2, agrobot_steps=2, agrobot_max_windows=16)
     return config
 
 
