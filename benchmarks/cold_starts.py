@@ -60,17 +60,20 @@ def main(argv):
     print("| method | " + " | ".join(f"after {s:.0f} s: median / p90 (mrad/s)" for s in SECONDS)
           + " |")
     print("|---" * (len(SECONDS) + 1) + "|")
+    ends = [round(seconds / cycle_s) for seconds in SECONDS]
     rows, predicted = {}, {}
     for name, (run, p, carry) in runs.items():
-        cells = []
-        for seconds in SECONDS:
-            upto = round(seconds / cycle_s)
-            final, out = run(p, carry, jax.tree.map(lambda a, n=upto: a[:, :n], cycles))
-            error = 1e3 * np.abs(np.asarray(final.yaw_rate_bias) - bias)
+        # One pass over each segment, in chunks that end at the times read, each
+        # started from the carry the one before ended with.
+        cells, chunks = [], []
+        for seconds, begin, end in zip(SECONDS, [0, *ends[:-1]], ends, strict=True):
+            carry, out = run(p, carry, jax.tree.map(lambda a, b=begin, e=end: a[:, b:e], cycles))
+            chunks.append(np.asarray(out.predicted))
+            error = 1e3 * np.abs(np.asarray(carry.yaw_rate_bias) - bias)
             cells.append({"seconds": seconds, "median": float(np.median(error)),
                           "p90": float(np.percentile(error, 90))})
         rows[name] = cells
-        predicted[name] = np.asarray(out.predicted)  # the whole segments'
+        predicted[name] = np.concatenate(chunks, axis=1)  # the whole segments'
         print(f"| {name} | " + " | ".join(f"{c['median']:.2f} / {c['p90']:.2f}" for c in cells)
               + " |", flush=True)
     no_fix = no_fix_segments(test, predicted)

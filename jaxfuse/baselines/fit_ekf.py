@@ -174,7 +174,8 @@ def main(argv):
     after = float(jax.jit(make_loss(loss_config, None))(params, evaluation))
     print(f"hard-gate loss on train_long: paper {before:.4f}, tuned {after:.4f}")
     metadata = {
-        "settings": settings._asdict(), "loss": history, "wall_s": time.time() - start,
+        "settings": settings._asdict(), "huber_delta": loss_config.huber_delta,
+        "loss": history, "wall_s": time.time() - start,
         "train_long_loss": {"paper": before, "tuned": after},
     }
     ekf.save_params(params, cli.OUT.value, metadata)

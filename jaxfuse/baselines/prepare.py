@@ -152,9 +152,9 @@ def prepare_baselines(
     """Fit the tuned EKF and train Agrobot into ``directory`` unless valid files are there.
 
     Args:
-      config: uses ``baselines.ekf_fit_steps``, ``baselines.agrobot_steps``,
-        ``baselines.agrobot_max_windows``, ``loss`` and ``seed`` (and ``data`` when
-        ``drives`` is None).
+      config: uses ``baselines.ekf_fit_steps``, ``baselines.ekf_huber_delta``,
+        ``baselines.agrobot_steps``, ``baselines.agrobot_max_windows``, ``loss`` and
+        ``seed`` (and ``data`` when ``drives`` is None).
       directory: the folder (created if missing).
       drives: batched training drives, or a function returning them; None:
         :func:`jaxfuse.training_data.baseline_drives`. A function (and the default) is
@@ -186,8 +186,10 @@ def prepare_baselines(
         if need_ekf:
             start = time.perf_counter()
             settings = fit_ekf.FitSettings(steps=b.ekf_fit_steps, seed=config.seed)
-            params, history = fit_ekf.fit(drives, fit_ekf.ekf_loss_config(config), settings)
+            loss_config = fit_ekf.ekf_loss_config(config)
+            params, history = fit_ekf.fit(drives, loss_config, settings)
             ekf.save_params(params, ekf_path, {"loss": history, "settings": settings._asdict(),
+                                               "huber_delta": loss_config.huber_delta,
                                                "wall_s": time.perf_counter() - start})
             print(f"Fitted the tuned EKF in {time.perf_counter() - start:.0f} s -> {ekf_path}")
         if need_agrobot:
