@@ -12,6 +12,9 @@ Equation labels refer to ``paper.tex``:
   :func:`innovation_size`, the unsaturated view FusionNet also reads (not in the paper);
 * ``eq:fuse`` -> :func:`gated_update`.
 
+Not in the paper: the tuned EKF's covariance recursion, :func:`propagate_covariance`
+over :func:`motion_jacobian`.
+
 Not in the paper: :func:`yaw_rate_bias_update`, the gyro bias estimate both the learned
 filter and the tuned EKF subtract from the control's yaw rate, and
 :func:`speed_scale_update`, the wheel-speed scale estimate both multiply into the control's
@@ -141,6 +144,53 @@ def innovation_size(r: chex.Array, c: chex.Array) -> chex.Array:
 def gated_update(x_pred: chex.Array, o: chex.Array, r: chex.Array) -> chex.Array:
     """X_upd = X_pred + sigmoid(o) * r with heading wrapped, ``eq:fuse``; all ``[..., 4]``."""
     return wrap_heading(x_pred + jax.nn.sigmoid(o) * r)
+
+
+def propagate_covariance(cov: chex.Array, start: chex.Array, predicted: chex.Array,
+                         u: chex.Array, dt: chex.Array, process_std: chex.Array,
+                         hold_at_standstill: chex.Array | bool = True) -> chex.Array:
+    """The state covariance through one cycle's R motion steps (not in the paper).
+
+    P_k = F_k P_{k-1} F_k^T + diag(q^2 dt_k) per step, F_k = :func:`motion_jacobian` at
+    the state before the step, with continuous-time process noise (q in state units per
+    sqrt(s), so it means the same at any rate); with ``hold_at_standstill`` the
+    position's noise accrues only while the chassis says the car moves (:func:`moving_dt`).
+
+    In closed form, not as R sequential matrix products: every F_k is I + a_k E_x + b_k E_y
+    (the heading's column moves x and y; E_x = e_x e_psi^T, E_y = e_y e_psi^T), and
+    E_x, E_y square to zero and multiply to zero, so the product of the steps after k is
+    I + A_k E_x + B_k E_y with A_k, B_k the sums of their a and b. Each step's noise
+    Q_k then reaches the end as Q_k + q_psi,k (c_k e_psi^T + e_psi c_k^T + c_k c_k^T),
+    c_k = (A_k, B_k, 0, 0): a few sums over the steps.
+
+    Args:
+      cov: ``[4, 4]`` the covariance at ``start``.
+      start: ``[4]`` the state before the first step.
+      predicted: ``[R, 4]`` the state after each step (:func:`rollout`).
+      u: ``[R, 3]`` the controls of the steps; dt: ``[R]`` their seconds.
+      process_std: ``[4]`` q.
+
+    Returns:
+      ``[4, 4]``, symmetrised.
+    """
+    before = jnp.concatenate([start[None], predicted[:-1]], axis=0)
+    jacobians = motion_jacobian(before, u, dt)
+    heading_to_position = jacobians[:, :2, _HEADING]  # [R, 2]: (a_k, b_k)
+    position_dt = jnp.where(hold_at_standstill, moving_dt(dt, u[:, 0]), dt)
+    step_dt = jnp.stack([position_dt, position_dt, dt, dt], axis=-1)
+    process = jnp.square(process_std)[None, :] * step_dt  # [R, 4]
+    # The whole cycle's transition, and each step's to the end (the steps after it).
+    total = jnp.sum(heading_to_position, axis=0)
+    after = total[None, :] - jnp.cumsum(heading_to_position, axis=0)  # [R, 2]
+    coupling = jnp.eye(4, dtype=cov.dtype).at[:2, _HEADING].set(total)
+    heading_noise = process[:, _HEADING]
+    cross = jnp.sum(heading_noise[:, None] * after, axis=0)  # [2]
+    spread = jnp.einsum("k,ki,kj->ij", heading_noise, after, after)  # [2, 2]
+    noise = jnp.diag(jnp.sum(process, axis=0))
+    noise = noise.at[:2, _HEADING].add(cross).at[_HEADING, :2].add(cross)
+    noise = noise.at[:2, :2].add(spread)
+    cov = coupling @ cov @ coupling.T + noise
+    return 0.5 * (cov + cov.T)
 
 
 # The gyro's turn-on bias (0.1-0.5 deg/s on automotive and consumer MEMS) is constant over

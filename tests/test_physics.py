@@ -203,3 +203,30 @@ def test_a_course_fix_while_reversing_is_turned_into_a_heading():
     # reversing: turned; a dual antenna's heading: kept; forward or creeping: kept.
     np.testing.assert_allclose(got, [0.1, 0.12, 0.1 + np.pi,
                                      -3.1 + np.pi], atol=1e-6)
+
+
+def test_propagate_covariance_equals_the_step_by_step_recursion():
+    """The closed form is P <- F P F^T + diag(q^2 dt) applied step by step."""
+    rng = np.random.default_rng(3)
+    r = 20
+    start = jnp.array([1.0, -2.0, 8.0, 0.7])
+    u = jnp.asarray(np.stack([8.0 + rng.normal(0, 1, r), rng.normal(0, 0.5, r),
+                              rng.normal(0, 0.2, r)], axis=-1), jnp.float32)
+    u = u.at[5:8, 0].set(0.0)  # a standstill: the position's noise holds there
+    dt = jnp.asarray(rng.uniform(0.008, 0.012, r), jnp.float32)
+    predicted = physics.rollout(start, u, dt)
+    root = rng.normal(0, 1, (4, 4))
+    cov = jnp.asarray(root @ root.T + np.eye(4), jnp.float32)
+    q = jnp.array([0.2, 0.3, 0.5, 0.02])
+    for hold in (True, False):
+        expected = np.asarray(cov, np.float64)
+        before = np.concatenate([np.asarray(start)[None], np.asarray(predicted)[:-1]])
+        for k in range(r):
+            f = np.asarray(physics.motion_jacobian(jnp.asarray(before[k]), u[k], dt[k]),
+                           np.float64)
+            moving = float(dt[k]) if (not hold or abs(float(u[k, 0])) > 0.01) else 0.0
+            noise = np.square(np.asarray(q, np.float64)) * [moving, moving, dt[k], dt[k]]
+            expected = f @ expected @ f.T + np.diag(noise)
+        np.testing.assert_allclose(
+            physics.propagate_covariance(cov, start, predicted, u, dt, q, hold), expected,
+            rtol=1e-5, atol=1e-6)

@@ -394,19 +394,10 @@ def predict(
         physics.with_speed_scale(schema.control_from_frames(frames), carry.speed_scale),
         carry.yaw_rate_bias)
     predicted = physics.rollout(carry.state, u, frames.dt)
-    before = jnp.concatenate([carry.state[None], predicted[:-1]], axis=0)
-    jacobians = physics.motion_jacobian(before, u, frames.dt)
-    position_dt = jnp.where(params.standstill_hold > 0.5,
-                            physics.moving_dt(frames.dt, u[:, 0]), frames.dt)
-    dt = jnp.stack([position_dt, position_dt, frames.dt, frames.dt], axis=-1)
-    process = jnp.exp(2.0 * params.log_process_std)[None, :] * dt
-
-    def step(cov, xs):
-        f, q = xs
-        return f @ cov @ f.T + jnp.diag(q), None
-
-    cov, _ = jax.lax.scan(step, carry.covariance, (jacobians, process))
-    return predicted, symmetrize(cov)
+    cov = physics.propagate_covariance(
+        carry.covariance, carry.state, predicted, u, frames.dt,
+        jnp.exp(params.log_process_std), params.standstill_hold > 0.5)
+    return predicted, cov
 
 
 def reset_credible(
