@@ -434,10 +434,24 @@ def config_differences(saved: dict, given: dict, where: str = "config.model") ->
     return out
 
 
+def _existing_checkpoint_folder(checkpoint_dir: str | Path) -> Path:
+    """``checkpoint_dir`` as an absolute path, or FileNotFoundError where there is no such
+    folder: Orbax's manager would create an empty one and then find nothing in it."""
+    path = Path(checkpoint_dir).absolute()
+    if not path.is_dir():
+        raise FileNotFoundError(f"checkpoint_dir: {checkpoint_dir} is not a folder (expected "
+                                f"WORKDIR/best or WORKDIR/checkpoints of a training run)")
+    return path
+
+
 def checkpoint_model_config(checkpoint_dir: str | Path) -> ml_collections.ConfigDict | None:
     """The model config saved with the newest readable checkpoint in ``checkpoint_dir``
-    (None if no checkpoint carries one). Reads only."""
-    with ocp.CheckpointManager(Path(checkpoint_dir).absolute()) as manager:
+    (None if no checkpoint carries one). Reads only.
+
+    Raises:
+      FileNotFoundError: ``checkpoint_dir`` is not a folder.
+    """
+    with ocp.CheckpointManager(_existing_checkpoint_folder(checkpoint_dir)) as manager:
         for step in sorted(manager.all_steps(), reverse=True):
             try:
                 meta = manager.restore(
@@ -459,6 +473,9 @@ def restore_params(checkpoint_dir: str | Path, config=None,
     ``model`` disagrees, the checkpoint is refused, naming the differing keys.
     ``set_aside=False`` (evaluation) only reads: a damaged checkpoint raises instead of
     being moved aside (see :func:`train`).
+
+    Raises:
+      FileNotFoundError: ``checkpoint_dir`` is not a folder, or holds no usable checkpoint.
     """
     saved = checkpoint_model_config(checkpoint_dir)
     if saved is not None and config is not None:
@@ -467,8 +484,8 @@ def restore_params(checkpoint_dir: str | Path, config=None,
             raise ValueError(f"{checkpoint_dir}: trained with another model config; "
                              f"differing keys: {'; '.join(differing)}")
     if saved is None and config is None:
-        raise ValueError(f"{checkpoint_dir}: the checkpoint carries no model config; pass "
-                         f"the config it was trained with")
+        raise ValueError(f"{checkpoint_dir}: no checkpoint there carries a model config (it "
+                         f"holds none, or only older ones); pass the config it was trained with")
     model = nets.make_model(saved if saved is not None else config.model)
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     abstract = jax.tree.map(

@@ -305,3 +305,17 @@ def test_a_restore_error_that_is_not_damage_moves_nothing(uninterrupted, data, t
         training.restore_params(tmp_path / "best", set_aside=False)
     assert steps() == before and before["best"]
     assert not (tmp_path / "checkpoints-damaged").exists()
+
+
+def test_a_missing_checkpoint_folder_is_named_and_not_created(tmp_path):
+    missing = tmp_path / "no_run" / "best"
+    with pytest.raises(FileNotFoundError, match="no_run/best is not a folder"):
+        training.restore_params(missing, set_aside=False)
+    with pytest.raises(FileNotFoundError, match="is not a folder"):
+        training.checkpoint_model_config(missing)
+    assert not (tmp_path / "no_run").exists()
+
+
+def test_an_empty_checkpoint_folder_is_refused_with_what_to_pass(tmp_path):
+    with pytest.raises(ValueError, match="no checkpoint there carries a model config"):
+        training.restore_params(tmp_path, set_aside=False)
