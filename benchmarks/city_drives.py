@@ -220,7 +220,12 @@ def main(argv):
         model, params = training.restore_params(cli.CHECKPOINT.value, set_aside=False)
     else:
         model, params = pretrained.load()
-    ekf_path = cli.value_or(cli.EKF_PARAMS, "workdir/default/baselines/ekf_tuned.json")
+    ekf_path = Path(cli.value_or(cli.EKF_PARAMS, "workdir/default/baselines/ekf_tuned.json"))
+    if not ekf_path.exists():  # also when only writing drives: each is scored as it is made
+        raise FileNotFoundError(
+            f"--ekf_params: no tuned EKF at {ekf_path}; the main job (train.py) fits it into "
+            f"WORKDIR/baselines, or fit one with `python -m jaxfuse.baselines.fit_ekf "
+            f"--config configs/default.py --out EKF.json`")
     methods = {"ours": evaluate.learned_method(model, params),
                "ekf_tuned": ekf.tuned_method(ekf.load_params(ekf_path))}
     rng = np.random.default_rng(cli.value_or(cli.SEED, 1))

@@ -85,6 +85,18 @@ def test_evaluate_takes_a_checkpoint_or_shipped_weights_with_their_baselines(par
         evaluate.main([])
 
 
+def test_city_drives_names_a_missing_ekf_before_writing_any_drive(parse, tmp_path):
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        city_drives = importlib.import_module("city_drives")
+    finally:
+        sys.path.remove(str(REPO / "benchmarks"))
+    parse(f"--out={tmp_path / 'drives'}", f"--ekf_params={tmp_path / 'none.json'}")
+    with pytest.raises(FileNotFoundError, match=r"--ekf_params: no tuned EKF at .*none\.json"):
+        city_drives.main([])
+    assert not (tmp_path / "drives").exists()
+
+
 def test_simulate_main_in_process_writes_summary_and_plot(parse, tmp_path, capsys):
     from jaxfuse import simulate
 
