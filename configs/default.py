@@ -171,10 +171,11 @@ def get_baselines_config() -> ml_collections.ConfigDict:
     b = ml_collections.ConfigDict()
     b.ekf_fit_steps = 150  # Adam steps on the EKF's noise parameters
     # The Huber delta of the EKF's fitting loss (m; the learned filter's is loss.huber_delta).
-    # The paper's 1 fits it better than the learned filter's 3 on the simulator (tables
-    # are RMSEs): test set 2.0395 against 2.3277 m (seed 0) and 2.0889 against 2.4031
-    # (seed 1), trip 5.069 against 5.733 and 7.259 against 9.373; about the same on
-    # comma2k19 (0.3229 against 0.3263, 0.3307 against 0.3007) and the city drives.
+    # The paper's 1 fits it better than the learned filter's 3 on the simulator (RMSEs,
+    # fitted before the covariance's closed form): test set 2.0395 against 2.3277 m
+    # (seed 0) and 2.0889 against 2.4031 (seed 1), trip 5.069 against 5.733 and 7.259
+    # against 9.373; about the same on comma2k19 (0.3229 against 0.3263, 0.3307 against
+    # 0.3007) and the city drives.
     b.ekf_huber_delta = 1.0
     b.agrobot_steps = 1500  # TCN steps at batch 64 (its code trains 3000 epochs)
     b.agrobot_max_windows = 20000

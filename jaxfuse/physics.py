@@ -171,7 +171,7 @@ def propagate_covariance(cov: chex.Array, start: chex.Array, predicted: chex.Arr
       process_std: ``[4]`` q.
 
     Returns:
-      ``[4, 4]``, symmetrised.
+      ``[4, 4]``, symmetric up to float rounding (the EKF symmetrises it).
     """
     before = jnp.concatenate([start[None], predicted[:-1]], axis=0)
     jacobians = motion_jacobian(before, u, dt)
@@ -189,8 +189,7 @@ def propagate_covariance(cov: chex.Array, start: chex.Array, predicted: chex.Arr
     noise = jnp.diag(jnp.sum(process, axis=0))
     noise = noise.at[:2, _HEADING].add(cross).at[_HEADING, :2].add(cross)
     noise = noise.at[:2, :2].add(spread)
-    cov = coupling @ cov @ coupling.T + noise
-    return 0.5 * (cov + cov.T)
+    return coupling @ cov @ coupling.T + noise
 
 
 # The gyro's turn-on bias (0.1-0.5 deg/s on automotive and consumer MEMS) is constant over

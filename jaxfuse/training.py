@@ -476,6 +476,8 @@ def restore_params(checkpoint_dir: str | Path, config=None,
 
     Raises:
       FileNotFoundError: ``checkpoint_dir`` is not a folder, or holds no usable checkpoint.
+      ValueError: no checkpoint there carries a model config and ``config`` is None, or
+        the saved one differs from ``config.model``.
     """
     saved = checkpoint_model_config(checkpoint_dir)
     if saved is not None and config is not None:

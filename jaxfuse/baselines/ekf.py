@@ -397,7 +397,7 @@ def predict(
     cov = physics.propagate_covariance(
         carry.covariance, carry.state, predicted, u, frames.dt,
         jnp.exp(params.log_process_std), params.standstill_hold > 0.5)
-    return predicted, cov
+    return predicted, symmetrize(cov)
 
 
 def reset_credible(
