@@ -257,31 +257,58 @@ def motion_windows(model: FusionModel, previous: chex.Array, q: chex.Array) -> c
     return sequence[index]
 
 
+class MotionOutputs(NamedTuple):
+    """MotionNet on every frame of N prediction windows.
+
+    Attributes:
+      delta_u: ``[N, R, 3]`` the control corrections (``eq:apply_res``).
+      q: ``[N, R, F]`` the motion features.
+    """
+
+    delta_u: chex.Array
+    q: chex.Array
+
+
+def motion_outputs(
+    model: FusionModel,
+    params: chex.ArrayTree,
+    frames: schema.SensorFrames,
+    dropout_rng: chex.PRNGKey | None = None,
+) -> MotionOutputs:
+    """MotionNet on each prediction window, ``jax.vmap`` over the windows of ``frames``
+    (``[N, R, ...]``; N may span many vehicles' windows, as in training); dropout on with
+    a ``dropout_rng``. Under the vmap every dense layer is one GEMM over all N R frames
+    (:func:`jaxfuse.nets.matmul_dtype`'s ``vmapped_rows``)."""
+    deterministic = dropout_rng is None
+    motion = jax.vmap(
+        lambda imu, ch, key: model.apply(params, imu, ch, deterministic, True, method="motion",
+                                         rngs=None if key is None else {"dropout": key}),
+    )
+    keys = None if deterministic else jax.random.split(dropout_rng, frames.dt.shape[0])
+    return MotionOutputs(*motion(frames.imu, frames.chassis, keys))
+
+
 def input_features(
     model: FusionModel,
     params: chex.ArrayTree,
     carry: FilterCarry,
     cycles: schema.Cycles,
     dropout_rng: chex.PRNGKey | None = None,
+    motion: MotionOutputs | None = None,
 ) -> InputFeatures:
     """Run the non-recurrent networks over every frame and epoch of ``cycles`` at once.
 
-    MotionNet reads each frame (``jax.vmap`` over the prediction windows, the R frames of
-    a window as one batch), MeasurementNet's dense layers each epoch's frame and quality,
-    and the window block of FusionNet's encoder each cycle's window: none depends on the state,
-    so nothing of this runs inside the scan.
+    MotionNet reads each frame (:func:`motion_outputs`, unless ``motion`` gives its
+    outputs for these cycles already), MeasurementNet's dense layers each epoch's frame
+    and quality, and the window block of FusionNet's encoder each cycle's window: none
+    depends on the state, so nothing of this runs inside the scan.
     """
     deterministic = dropout_rng is None
     frames = cycles.frames
-    # One prediction window per vmapped call; its R frames go through as one batch.
-    motion = jax.vmap(
-        lambda imu, ch, key: model.apply(params, imu, ch, deterministic, method="motion",
-                                         rngs=None if key is None else {"dropout": key}),
-    )
-    keys = None
-    if not deterministic:
-        keys = jax.random.split(jax.random.fold_in(dropout_rng, 0), frames.dt.shape[0])
-    delta_u, q = motion(frames.imu, frames.chassis, keys)
+    if motion is None:
+        motion = motion_outputs(model, params, frames,
+                                None if deterministic else jax.random.fold_in(dropout_rng, 0))
+    delta_u, q = motion
     windows = motion_windows(model, carry.motion_window, q)
     projected = model.apply(params, windows, method="project_window")
     encoding = model.apply(
@@ -396,6 +423,7 @@ def _run_block(
     carry: FilterCarry,
     cycles: schema.Cycles,
     dropout_rng: chex.PRNGKey | None,
+    motion: MotionOutputs | None,
 ) -> tuple[FilterCarry, FilterOutputs]:
     """The input features of these cycles at once, then the scan of the recurrence."""
     num_cycles = cycles.frames.dt.shape[0]
@@ -405,7 +433,7 @@ def _run_block(
     # gain (a course at walking pace), which the tuned EKF weighs by its std instead.
     chassis_speed = cycles.frames.chassis[:, -1, schema.CHASSIS_SPEED]
     cycles = cycles._replace(gnss=schema.screened(cycles.gnss, chassis_speed))
-    features = input_features(model, params, carry, cycles, dropout_rng)
+    features = input_features(model, params, carry, cycles, dropout_rng, motion)
     keys = None
     if dropout_rng is not None:
         keys = jax.random.split(jax.random.fold_in(dropout_rng, 2), num_cycles)
@@ -428,6 +456,7 @@ def run(
     cycles: schema.Cycles,
     dropout_rng: chex.PRNGKey | None = None,
     block_cycles: int = BLOCK_CYCLES,
+    motion: MotionOutputs | None = None,
 ) -> tuple[FilterCarry, FilterOutputs]:
     """The filter over N cycles of one vehicle, as ``lax.scan``.
 
@@ -442,6 +471,9 @@ def run(
       cycles: :class:`jaxfuse.schema.Cycles` with frames ``[N, R, ...]`` and epochs ``[N]``.
       dropout_rng: a key for training (dropout on), or None for evaluation.
       block_cycles: cycles per block (static).
+      motion: MotionNet's outputs on ``cycles``' frames (``[N, R, ...]``), where the
+        caller computed them already (training runs :func:`motion_outputs` once over a
+        whole batch's windows); by default the filter runs MotionNet itself.
 
     Returns:
       (the final carry, :class:`FilterOutputs` with a leading ``[N]`` axis).
@@ -453,25 +485,26 @@ def run(
             f"carry.state [4], got {list(cycles.frames.dt.shape)} and {list(carry.state.shape)}"
         )
     if num_cycles <= block_cycles:
-        return _run_block(model, params, carry, cycles, dropout_rng)
+        return _run_block(model, params, carry, cycles, dropout_rng, motion)
     num_blocks, remainder = divmod(num_cycles, block_cycles)
     split = num_blocks * block_cycles
     blocks = jax.tree.map(
-        lambda a: a[:split].reshape(num_blocks, block_cycles, *a.shape[1:]), cycles
+        lambda a: a[:split].reshape(num_blocks, block_cycles, *a.shape[1:]), (cycles, motion)
     )
     keys = None
     if dropout_rng is not None:
         keys = jax.random.split(jax.random.fold_in(dropout_rng, 3), num_blocks + 1)
 
     def block(carry, xs):
-        cycles_of_block, key = xs
-        return _run_block(model, params, carry, cycles_of_block, key)
+        (cycles_of_block, motion_of_block), key = xs
+        return _run_block(model, params, carry, cycles_of_block, key, motion_of_block)
 
     carry, outputs = jax.lax.scan(block, carry, (blocks, None if keys is None else keys[:-1]))
     outputs = jax.tree.map(lambda a: a.reshape(split, *a.shape[2:]), outputs)
     if remainder:
-        rest = jax.tree.map(lambda a: a[split:], cycles)
-        carry, last = _run_block(model, params, carry, rest, None if keys is None else keys[-1])
+        rest, rest_motion = jax.tree.map(lambda a: a[split:], (cycles, motion))
+        carry, last = _run_block(model, params, carry, rest, None if keys is None else keys[-1],
+                                 rest_motion)
         outputs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outputs, last)
     return carry, outputs
 

@@ -80,7 +80,47 @@ class HashDropout(nn.Module):
 FEATURE_DTYPES = ("float32", "bfloat16")
 
 
-def matmul_dtype(dtype: str) -> dict:
+@functools.cache
+def _rows_matmul(preferred_element_type) -> jax.custom_batching.custom_vmap:
+    """``x [..., in] @ kernel [in, out]`` whose batching rule treats a vmapped axis of x as
+    more rows: one GEMM over ``[B * ..., in]``.
+
+    vmap's own rule for a dense layer under a vmap over windows leaves two contracting
+    axes (windows and frames) in the kernel's gradient, and XLA on a CPU copies every
+    layer's activations into a transposed layout to canonicalise that GEMM: MotionNet's
+    gradient at paper sizes took 0.76 s for 256 x 25 windows of 20 frames against 0.55 s
+    as rows. The rule emits plain operations, so ``grad`` of the vmapped call is the
+    rows' gradient; per-example kernels (a vmap over parameters) batch as usual.
+    """
+    def matmul(x, kernel):
+        return jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())),
+                                   preferred_element_type=preferred_element_type)
+
+    rows_matmul = jax.custom_batching.custom_vmap(matmul)
+
+    @rows_matmul.def_vmap
+    def _(axis_size, in_batched, x, kernel):
+        x_batched, kernel_batched = in_batched
+        if kernel_batched:
+            if not x_batched:
+                x = jnp.broadcast_to(x, (axis_size, *x.shape))
+            return jax.vmap(matmul)(x, kernel), True
+        rows = matmul(x.reshape(-1, x.shape[-1]), kernel)
+        return rows.reshape(*x.shape[:-1], kernel.shape[-1]), True
+
+    return rows_matmul
+
+
+def _rows_dot_general(lhs, rhs, dimension_numbers, precision=None,
+                      preferred_element_type=None):
+    """``nn.Dense``'s ``dot_general`` through :func:`_rows_matmul`."""
+    if dimension_numbers != (((lhs.ndim - 1,), (0,)), ((), ())) or precision is not None:
+        raise ValueError(f"rows matmul: expected a dense layer's contraction of the last "
+                         f"axis at default precision, got {dimension_numbers}, {precision}")
+    return _rows_matmul(preferred_element_type)(lhs, rhs)
+
+
+def matmul_dtype(dtype: str, vmapped_rows: bool = False) -> dict:
     """``nn.Dense`` arguments for matmuls whose operands are rounded to ``dtype`` and
     whose sums and outputs stay float32 (parameters are float32 either way).
 
@@ -89,14 +129,20 @@ def matmul_dtype(dtype: str) -> dict:
     1.03 ms in float32 on one core of an Intel CPU with AMX, and on 2,000 frames 3.5
     against 5.0 ms on one core of a Zen 4 EPYC (AVX512-BF16). On one cycle's 20 frames
     it gains nothing on either (on the Zen 4, 0.18 against 0.13 ms).
+
+    ``vmapped_rows``: the layer runs under a ``jax.vmap`` whose axis is more rows of the
+    same GEMM (MotionNet over prediction windows, :func:`_rows_matmul`).
     """
     if dtype not in FEATURE_DTYPES:
         raise ValueError(f"feature_dtype: expected one of {FEATURE_DTYPES}, got {dtype!r}")
-    if dtype == "float32":
-        return {}
-    return {"dtype": jnp.dtype(dtype),
-            "dot_general": functools.partial(jax.lax.dot_general,
-                                             preferred_element_type=jnp.float32)}
+    output = None if dtype == "float32" else jnp.float32
+    base = _rows_dot_general if vmapped_rows else jax.lax.dot_general
+    arguments = {}
+    if dtype != "float32":
+        arguments["dtype"] = jnp.dtype(dtype)
+    if vmapped_rows or output is not None:
+        arguments["dot_general"] = functools.partial(base, preferred_element_type=output)
+    return arguments
 
 
 class MLP(nn.Module):
@@ -115,10 +161,11 @@ class MLP(nn.Module):
     dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, x: chex.Array, deterministic: bool):
+    def __call__(self, x: chex.Array, deterministic: bool, vmapped_rows: bool = False):
+        """``vmapped_rows``: under a vmap whose axis is more rows (:func:`matmul_dtype`)."""
         tapped = None
         for i, width in enumerate(self.hidden):
-            x = nn.relu(nn.Dense(width, **matmul_dtype(self.dtype))(x))
+            x = nn.relu(nn.Dense(width, **matmul_dtype(self.dtype, vmapped_rows))(x))
             if i == self.tap:
                 tapped = x
             x = HashDropout(self.dropout)(x, deterministic)
@@ -182,14 +229,16 @@ class MotionNet(nn.Module):
     dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, frame: chex.Array, deterministic: bool):
-        """Args: frame ``[..., 16]`` normalised IMU and chassis. Returns (delta_u ``[..., 3]``,
+    def __call__(self, frame: chex.Array, deterministic: bool, vmapped_rows: bool = False):
+        """Args: frame ``[..., 16]`` normalised IMU and chassis; ``vmapped_rows``: called
+        under a vmap over windows (:func:`matmul_dtype`). Returns (delta_u ``[..., 3]``,
         Q ``[..., hidden[feature_layer]]``)."""
         x, q = MLP(self.hidden, self.dropout, tap=self.feature_layer, dtype=self.dtype)(
-            frame, deterministic)
+            frame, deterministic, vmapped_rows)
         # Zero-initialised: the untrained model is plain dead reckoning, and training
         # learns a correction from there (the paper's "small correction" argument).
-        delta_u = nn.Dense(schema.CONTROL_DIM, kernel_init=nn.initializers.zeros)(x)
+        delta_u = nn.Dense(schema.CONTROL_DIM, kernel_init=nn.initializers.zeros,
+                           **matmul_dtype("float32", vmapped_rows))(x)
         return delta_u, q
 
 
@@ -363,10 +412,13 @@ class FusionModel(nn.Module):
             axis=-1,
         )
 
-    def motion(self, imu: chex.Array, chassis: chex.Array, deterministic: bool = True):
+    def motion(self, imu: chex.Array, chassis: chex.Array, deterministic: bool = True,
+               vmapped_rows: bool = False):
         """MotionNet on frames: imu ``[..., 6]``, chassis ``[..., 10]`` -> (delta_u
-        ``[..., 3]``, Q ``[..., F]``)."""
-        return self.motion_net(self._frame_inputs(imu, chassis), deterministic)
+        ``[..., 3]``, Q ``[..., F]``). ``vmapped_rows``: the call is under a ``jax.vmap``
+        over windows, whose frames its dense layers then batch as one GEMM
+        (:func:`matmul_dtype`); a call under ``grad`` and no vmap must leave it False."""
+        return self.motion_net(self._frame_inputs(imu, chassis), deterministic, vmapped_rows)
 
     def encode_measurement(self, imu: chex.Array, chassis: chex.Array,
                            gnss: schema.GnssEpochs, deterministic: bool = True) -> chex.Array:

@@ -132,14 +132,17 @@ def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
 
 
 def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=None,
-                 start_state=None, unaided_s=0.0, yaw_rate_bias=0.0, bias_age_s=0.0):
+                 start_state=None, unaided_s=0.0, yaw_rate_bias=0.0, bias_age_s=0.0,
+                 motion: jf.MotionOutputs | None = None):
     """:class:`jaxfuse.losses.LossTerms` of the filter on one segment, started from
     ``start_state`` ``[4]`` (default: the truth, ``drive.initial_state``) dead-reckoned
     for ``unaided_s`` seconds, with the gyro bias estimate ``yaw_rate_bias`` (rad/s)
-    learnt for ``bias_age_s`` seconds."""
+    learnt for ``bias_age_s`` seconds; ``motion``: MotionNet's outputs on its frames, if
+    computed already (:func:`jaxfuse.filter.run`)."""
     start = drive.initial_state if start_state is None else start_state
     carry = jf.init_carry(model, start, unaided_s, yaw_rate_bias, bias_age_s)
-    _, out = jf.run(model, params, carry, schema.drive_cycles(drive), dropout_rng)
+    _, out = jf.run(model, params, carry, schema.drive_cycles(drive), dropout_rng,
+                    motion=motion)
     return losses.total_loss(
         out.predicted, out.updated, out.validity_logits, drive, loss_config, out.gain, start,
         out.measurement,
@@ -149,15 +152,28 @@ def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=No
 def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None,
                starts: augment.Starts | None = None):
     """Mean :class:`LossTerms` over a batch of segments (leading axis); ``starts``: the
-    filters' initial states (default: the truth, just measured)."""
+    filters' initial states (default: the truth, just measured).
+
+    MotionNet runs once over the windows of every segment (:func:`jaxfuse.filter.
+    motion_outputs`), outside the vmap over segments: under two vmaps its layers' kernel
+    gradients would contract over segments and frames, which XLA on a CPU canonicalises
+    by copying each layer's activations (a fifth of a paper-sized step at batch 256)."""
     size = batch.truth.shape[0]
-    keys = None if dropout_rng is None else jax.random.split(dropout_rng, size)
+    keys = motion_key = None
+    if dropout_rng is not None:
+        dropout_rng, motion_key = jax.random.split(dropout_rng)
+        keys = jax.random.split(dropout_rng, size)
     if starts is None:
         zeros = jnp.zeros(size)
         starts = augment.Starts(batch.initial_state, zeros, zeros, zeros)
+    frames = jax.vmap(schema.drive_cycles)(batch).frames  # [S, N, R, ...]
+    motion = jf.motion_outputs(
+        model, params, jax.tree.map(lambda a: a.reshape(-1, *a.shape[2:]), frames), motion_key)
+    motion = jax.tree.map(lambda a: a.reshape(size, -1, *a.shape[1:]), motion)
     terms = jax.vmap(
-        lambda drive, key, start: segment_loss(model, params, drive, loss_config, key, *start)
-    )(batch, keys, starts)
+        lambda drive, key, start, motion: segment_loss(model, params, drive, loss_config, key,
+                                                       *start, motion=motion)
+    )(batch, keys, starts, motion)
     return jax.tree.map(jnp.mean, terms)
 
 

@@ -104,6 +104,30 @@ def test_dropout_only_in_training(model, params):
     assert not np.allclose(eval_a[1], train[1])
 
 
+def test_motion_net_as_rows_under_vmap_equals_the_plain_layers(model, params):
+    """``vmapped_rows`` changes how the dense layers batch, not what they compute: outputs
+    and gradients equal the plain vmap's, and a vmap over parameters (an ensemble) batches
+    its kernels as usual."""
+    rng = np.random.default_rng(4)
+    imu = jnp.asarray(rng.normal(size=(5, 20, 6)), jnp.float32)
+    chassis = jnp.asarray(rng.normal(size=(5, 20, 10)), jnp.float32)
+
+    def motion_loss(params, vmapped_rows):
+        delta_u, q = jax.vmap(lambda i, c: model.apply(params, i, c, True, vmapped_rows,
+                                                       method="motion"))(imu, chassis)
+        return jnp.sum(delta_u**2) + jnp.sum(jnp.sin(q))
+
+    plain, plain_grad = jax.value_and_grad(motion_loss)(params, False)
+    rows, rows_grad = jax.jit(jax.value_and_grad(motion_loss), static_argnums=1)(params, True)
+    np.testing.assert_allclose(rows, plain, rtol=1e-6)
+    for a, b in zip(jax.tree.leaves(plain_grad), jax.tree.leaves(rows_grad), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * float(jnp.max(jnp.abs(a))))
+    ensemble = jax.tree.map(lambda p: jnp.stack([p, 0.5 * p]), params)
+    np.testing.assert_allclose(
+        jax.vmap(lambda p: motion_loss(p, True))(ensemble),
+        [plain, motion_loss(jax.tree.map(lambda p: 0.5 * p, params), False)], rtol=1e-6)
+
+
 @pytest.mark.parametrize("rate", [0.1, 0.5])
 def test_dropout_keep_rate_and_independence(rate):
     keys = jax.random.split(jax.random.key(3), 64)
