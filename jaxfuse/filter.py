@@ -478,12 +478,20 @@ def run(
     Returns:
       (the final carry, :class:`FilterOutputs` with a leading ``[N]`` axis).
     """
-    num_cycles, _ = schema.check_cycles(cycles)
+    num_cycles, r = schema.check_cycles(cycles)
     if cycles.frames.dt.ndim != 2 or carry.state.shape != (schema.STATE_DIM,):
         raise ValueError(
             f"run is for one vehicle (vmap it over vehicles): expected frames.dt [N, R] and "
             f"carry.state [4], got {list(cycles.frames.dt.shape)} and {list(carry.state.shape)}"
         )
+    if motion is not None:
+        expected = {"delta_u": (num_cycles, r, schema.CONTROL_DIM),
+                    "q": (num_cycles, r, model.motion_feature_dim)}
+        for name, shape in expected.items():
+            got = np.shape(getattr(motion, name))
+            if got != shape:
+                raise ValueError(f"motion.{name}: expected shape {list(shape)} (MotionNet on "
+                                 f"the cycles' frames), got {list(got)}")
     if num_cycles <= block_cycles:
         return _run_block(model, params, carry, cycles, dropout_rng, motion)
     num_blocks, remainder = divmod(num_cycles, block_cycles)

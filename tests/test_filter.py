@@ -60,6 +60,21 @@ def test_jit_equals_eager(model, params, drive, jitted_run):
         np.testing.assert_allclose(a, b, atol=1e-5)
 
 
+def test_motion_outputs_given_equal_the_filters_own_and_are_shape_checked(model, params,
+                                                                          drive):
+    """run(motion=...) (training's MotionNet over a whole batch) gives what the filter
+    computes itself, through blocks and their remainder; a wrong shape is named."""
+    cycles = schema.drive_cycles(drive)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    motion = jf.motion_outputs(model, params, cycles.frames)
+    _, own = jf.run(model, params, carry, cycles, block_cycles=4)
+    _, given = jf.run(model, params, carry, cycles, block_cycles=4, motion=motion)
+    for a, b in zip(own, given, strict=True):
+        np.testing.assert_allclose(b, a, atol=1e-6)
+    with pytest.raises(ValueError, match=r"motion\.q: expected shape"):
+        jf.run(model, params, carry, cycles, motion=motion._replace(q=motion.q[:, :, :-1]))
+
+
 def test_streaming_equals_scan(model, params, drive, jitted_run):
     cycles = schema.drive_cycles(drive)
     carry0 = jf.init_carry(model, jnp.asarray(drive.initial_state))
