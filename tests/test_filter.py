@@ -67,8 +67,9 @@ def test_motion_outputs_given_equal_the_filters_own_and_are_shape_checked(model,
     cycles = schema.drive_cycles(drive)
     carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
     motion = jf.motion_outputs(model, params, cycles.frames)
-    _, own = jf.run(model, params, carry, cycles, block_cycles=4)
-    _, given = jf.run(model, params, carry, cycles, block_cycles=4, motion=motion)
+    run = jax.jit(jf.run, static_argnums=(0, 5))
+    _, own = run(model, params, carry, cycles, None, 4)
+    _, given = run(model, params, carry, cycles, None, 4, motion)
     for a, b in zip(own, given, strict=True):
         np.testing.assert_allclose(b, a, atol=1e-6)
     with pytest.raises(ValueError, match=r"motion\.q: expected shape"):

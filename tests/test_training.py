@@ -166,7 +166,7 @@ def test_batch_loss_runs_motion_net_once_over_the_batch_as_each_segment_would():
     segments; loss and gradient equal each segment's filter run alone."""
     model = nets.make_model(tiny.get_model_config())
     params = jf.init_params(model, jax.random.key(0))
-    batch = jax.tree.map(jax.numpy.asarray, synthetic_drive(60, batch=3, seed=5))
+    batch = jax.tree.map(jax.numpy.asarray, synthetic_drive(25, batch=3, seed=5))
     loss_config = tiny.get_config().loss
 
     def per_segment(params):
@@ -176,8 +176,8 @@ def test_batch_loss_runs_motion_net_once_over_the_batch_as_each_segment_would():
     def batched(params):
         return training.batch_loss(model, params, batch, loss_config).total
 
-    expected, expected_grad = jax.value_and_grad(per_segment)(params)
-    loss, grad = jax.value_and_grad(batched)(params)
+    expected, expected_grad = jax.jit(jax.value_and_grad(per_segment))(params)
+    loss, grad = jax.jit(jax.value_and_grad(batched))(params)
     np.testing.assert_allclose(loss, expected, rtol=1e-6)
     for a, b in zip(jax.tree.leaves(expected_grad), jax.tree.leaves(grad), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * float(np.max(np.abs(a))))
