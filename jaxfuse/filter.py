@@ -23,7 +23,9 @@ One cycle (Fig. 3 of the paper):
 What reads only the inputs (MotionNet, MeasurementNet's dense layers, the window's block
 of FusionNet's encoder) depends on no carried state, so :func:`input_features` computes it
 for a block of cycles at once, as batched matmuls, before the scan over those cycles;
-only the LSTMs, the motion steps and the update are inside the recurrence.
+only the LSTMs, the motion steps and the update are inside the recurrence. MotionNet runs
+under ``jax.vmap`` over the prediction windows (:func:`motion_outputs`); training runs
+that once over every window of a batch and hands each segment's share to :func:`run`.
 
 The outer recurrence is a ``lax.scan`` over cycles. R is static per compiled function
 (from shapes), so a model trained at 5 Hz (R = 20) runs unchanged at 2.5 Hz (R = 40) and
