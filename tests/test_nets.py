@@ -117,15 +117,16 @@ def test_motion_net_as_rows_under_vmap_equals_the_plain_layers(model, params):
                                                        method="motion"))(imu, chassis)
         return jnp.sum(delta_u**2) + jnp.sum(jnp.sin(q))
 
-    plain, plain_grad = jax.value_and_grad(motion_loss)(params, False)
-    rows, rows_grad = jax.jit(jax.value_and_grad(motion_loss), static_argnums=1)(params, True)
+    value_and_grad = jax.jit(jax.value_and_grad(motion_loss), static_argnums=1)
+    plain, plain_grad = value_and_grad(params, False)
+    rows, rows_grad = value_and_grad(params, True)
     np.testing.assert_allclose(rows, plain, rtol=1e-6)
     for a, b in zip(jax.tree.leaves(plain_grad), jax.tree.leaves(rows_grad), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-6 * float(jnp.max(jnp.abs(a))))
     ensemble = jax.tree.map(lambda p: jnp.stack([p, 0.5 * p]), params)
     np.testing.assert_allclose(
-        jax.vmap(lambda p: motion_loss(p, True))(ensemble),
-        [plain, motion_loss(jax.tree.map(lambda p: 0.5 * p, params), False)], rtol=1e-6)
+        jax.jit(jax.vmap(lambda p: motion_loss(p, True)))(ensemble),
+        [plain, value_and_grad(jax.tree.map(lambda p: 0.5 * p, params), False)[0]], rtol=1e-6)
 
 
 @pytest.mark.parametrize("rate", [0.1, 0.5])

@@ -163,7 +163,8 @@ def test_data_parallel_loss_equals_single_device():
 
 def test_batch_loss_runs_motion_net_once_over_the_batch_as_each_segment_would():
     """batch_loss runs MotionNet over every segment's windows outside the vmap over
-    segments; loss and gradient equal each segment's filter run alone."""
+    segments; each segment's loss terms equal its filter run alone (the layers' gradients
+    under the vmap: tests/test_nets.py)."""
     model = nets.make_model(tiny.get_model_config())
     params = jf.init_params(model, jax.random.key(0))
     batch = jax.tree.map(jax.numpy.asarray, synthetic_drive(25, batch=3, seed=5))
@@ -171,16 +172,13 @@ def test_batch_loss_runs_motion_net_once_over_the_batch_as_each_segment_would():
 
     def per_segment(params):
         terms = jax.vmap(lambda d: training.segment_loss(model, params, d, loss_config))(batch)
-        return jax.numpy.mean(terms.total)
+        return jax.tree.map(jax.numpy.mean, terms)
 
-    def batched(params):
-        return training.batch_loss(model, params, batch, loss_config).total
-
-    expected, expected_grad = jax.jit(jax.value_and_grad(per_segment))(params)
-    loss, grad = jax.jit(jax.value_and_grad(batched))(params)
-    np.testing.assert_allclose(loss, expected, rtol=1e-6)
-    for a, b in zip(jax.tree.leaves(expected_grad), jax.tree.leaves(grad), strict=True):
-        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * float(np.max(np.abs(a))))
+    expected = jax.jit(per_segment)(params)
+    got = jax.jit(lambda p: training.batch_loss(model, p, batch, loss_config))(params)
+    for name in expected._fields:
+        np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-6,
+                                   err_msg=name)
 
 
 def _checkpoint_steps(workdir: Path) -> set[int]:
