@@ -101,10 +101,9 @@ def _rows_matmul(preferred_element_type) -> jax.custom_batching.custom_vmap:
     @rows_matmul.def_vmap
     def _(axis_size, in_batched, x, kernel):
         x_batched, kernel_batched = in_batched
+        del axis_size
         if kernel_batched:
-            if not x_batched:
-                x = jnp.broadcast_to(x, (axis_size, *x.shape))
-            return jax.vmap(matmul)(x, kernel), True
+            return jax.vmap(matmul, in_axes=(0 if x_batched else None, 0))(x, kernel), True
         rows = matmul(x.reshape(-1, x.shape[-1]), kernel)
         return rows.reshape(*x.shape[:-1], kernel.shape[-1]), True
 
@@ -135,14 +134,11 @@ def matmul_dtype(dtype: str, vmapped_rows: bool = False) -> dict:
     """
     if dtype not in FEATURE_DTYPES:
         raise ValueError(f"feature_dtype: expected one of {FEATURE_DTYPES}, got {dtype!r}")
-    output = None if dtype == "float32" else jnp.float32
+    if dtype == "float32":
+        return {"dot_general": _rows_dot_general} if vmapped_rows else {}
     base = _rows_dot_general if vmapped_rows else jax.lax.dot_general
-    arguments = {}
-    if dtype != "float32":
-        arguments["dtype"] = jnp.dtype(dtype)
-    if vmapped_rows or output is not None:
-        arguments["dot_general"] = functools.partial(base, preferred_element_type=output)
-    return arguments
+    return {"dtype": jnp.dtype(dtype),
+            "dot_general": functools.partial(base, preferred_element_type=jnp.float32)}
 
 
 class MLP(nn.Module):
