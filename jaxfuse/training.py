@@ -588,8 +588,10 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
       stop_after: stop after this global step (a resumable partial run, for tests).
 
     With ``config.train.init`` the model config and the starting parameters are that
-    trained model's (:func:`initial_model`); the optimiser starts afresh. A run that
-    finds checkpoints in ``workdir`` resumes from them instead.
+    trained model's (:func:`initial_model`); the optimiser starts afresh, and the starting
+    model is validated and saved to ``best/`` as step 0, so it stays there unless a
+    checkpoint validates better. A run that finds checkpoints in ``workdir`` resumes from
+    them instead.
     """
     workdir = Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
@@ -636,6 +638,18 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     data_digest = data.digest
     end = total_steps if stop_after is None else min(stop_after, total_steps)
     first = int(state.step)
+
+    def meta_of(step: int, plan: Plan) -> dict:
+        return {"step": step, "stage": plan.stage, "epoch": plan.epoch,
+                "model_config": _plain(config.model.to_dict()), "data_sha256": data_digest}
+
+    if init_params is not None and first == 0 and 0 not in best_steps:
+        # The model a fine-tune starts from competes for best/ too, so a fine-tune that
+        # only validates worse on the held-out drives returns what it started from.
+        val = float(eval_loss(state.params, validation).total)
+        _save(best, 0, state, meta_of(0, plan_of(0, stage_steps, stage_epochs)),
+              metrics={"validation_loss": val})
+        writer.write(0, {"validation_loss": val})
     bar = tqdm(total=total_steps, initial=first, desc="train", unit="step", dynamic_ncols=True)
     started, order_key, order = time.perf_counter(), None, None
     for step in range(first, end):
@@ -660,9 +674,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
                             rel=f"{scalars['relative']:.3g}", val=f"{scalars['validity']:.3g}",
                             abs=f"{scalars['absolute']:.3g}", gain=f"{scalars['gain']:.3g}")
         if done % tc.checkpoint_every == 0 or done == total_steps:
-            meta = {"step": done, "stage": plan.stage, "epoch": plan.epoch,
-                    "model_config": _plain(config.model.to_dict()),
-                    "data_sha256": data_digest}
+            meta = meta_of(done, plan)
             _save(latest, done, state, meta)
             # best/ holds the averaged parameters as its params: what evaluation restores.
             averaged = state._replace(params=average_params(state, tc.average_decay))

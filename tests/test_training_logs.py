@@ -2,8 +2,10 @@
 the simulator share and fine-tuning from a checkpoint (kill -9 and resume on logs:
 ``tests/test_training.py``)."""
 
+import json
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -151,3 +153,21 @@ def test_fine_tuning_on_logs_lowers_the_loss_on_held_out_logs(log_root, main_job
     loss = training.make_eval_loss(model, config.loss)
     _, state = training.train(config, tmp_path / "finetuned")
     assert float(loss(state.params, held_out).total) < float(loss(before, held_out).total)
+    validated = [json.loads(line) for line in (tmp_path / "finetuned" / "metrics.jsonl")
+                 .read_text().splitlines() if "validation_loss" in line]
+    assert [entry["step"] for entry in validated] == [0, int(state.step)]
+
+
+def test_a_fine_tune_that_only_hurts_returns_the_model_it_started_from(log_root, main_job,
+                                                                      tmp_path):
+    pretrained_dir = main_job[0]
+    config = _config([log_root / f"drive_00{i}" for i in range(4)], 0.0)
+    config.train.init = str(pretrained_dir)
+    config.train.checkpoint_every = 1000
+    config.train.learning_rate = 100.0  # every step overshoots
+    config.train.long_epochs = 0
+    _, before = training.restore_params(pretrained_dir / "best")
+    training.train(config, tmp_path / "ruined")
+    _, best = training.restore_params(tmp_path / "ruined" / "best")
+    for got, start in zip(jax.tree.leaves(best), jax.tree.leaves(before), strict=True):
+        np.testing.assert_array_equal(got, start)
