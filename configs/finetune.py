@@ -3,8 +3,11 @@
     python train.py --config configs/finetune.py --logs LOGS --logs_test HELD_OUT --workdir DIR
 
 Starts from ``jaxfuse/pretrained/default`` (the main job's model, with its model config)
-and trains on the logs alone (``logs.sim_share`` 0) for 8 epochs of each stage at 3e-3,
-three tenths of the default learning rate.
+and trains for 8 epochs of each stage at 3e-3, three tenths of the default learning rate,
+on the logs with a quarter of every stage simulated (``logs.sim_share`` 0.25): the
+simulator's canyons, tunnels and wild fixes keep what the model learnt of them, which a
+few drives rarely show. On the logs alone the fine-tuned model did better on the
+validation drives but followed bad fixes in canyons of the held-out ones (below).
 
 The loss keeps the paper's relative and absolute terms but drops the gain supervision and
 most of the validity term: a trained model's gains no longer need the supervision that
@@ -17,19 +20,20 @@ varies the car (wheelbase, steering ratio, speed scale, IMU biases, scale factor
 mounting) per route. For a car far outside that variety, train it too:
 ``--config.train.frozen="()"``.
 
-Measured against the previous settings (a quarter of every batch simulated, 4 epochs
-at 1e-3; README, "Train on your own logs"), position RMSE in m:
+Measured on 2026-12-22 against the logs alone (``--sim_share 0``, these settings
+before), position RMSE in m (README, "Train on your own logs"):
 
-* 12 six-minute city drives made without our simulator (``benchmarks/city_drives.py
-  --seed 7``), evaluated on its 9 drives of seed 1: 20 s windows 1.375 zero-shot, 1.110
-  with the previous settings, 0.688 with these; whole drives 3.134, 2.888 and 2.520.
-  The tuned EKF fitted on the same logs: 0.351 and 1.460.
 * 15 drives of the held-out receiver (``l1l5_module``, seed 2026), evaluated on the other
-  5: 1.227 zero-shot, 1.240 with the previous settings, 1.207 with these (the EKF fitted
-  on the 15 logs: 1.199); on 45 further drives (seed 4242) 1.222 with these against that
-  EKF's 1.279.
-* The simulated test set after fine-tuning: 1.983 (city) and 2.031 (l1l5) m against the
-  shipped model's 2.032: nothing of the simulator was forgotten.
+  5: 1.227 zero-shot; 1.296 on the logs alone, 1.190 with the quarter simulated. The EKF
+  fitted on the 15 logs alone: 1.198; on the same mixture: 1.203. On the logs alone the
+  validation drives' RMSE fell 15 % while the held-out drives' rose: 58 % of their windows
+  improved, but canyon windows with fixes 5 to 20 m off got several times worse.
+* 12 six-minute city drives made without our simulator (``benchmarks/city_drives.py
+  --seed 7``), evaluated on its 9 drives of seed 1, whole: 3.134 zero-shot; 2.712 on the
+  logs alone, 2.504 with the quarter simulated (20 s windows 0.796; 0.753 on the logs
+  alone in an earlier run). The EKF fitted on the same mixture: 1.350 (0.336).
+* The simulated test set after fine-tuning: 1.977 (city) and 2.085 (l1l5) m against the
+  shipped model's 2.032.
 """
 
 from configs import default
@@ -46,7 +50,7 @@ def get_config():
     t.long_epochs = 8
     t.checkpoint_every = 25
     t.frozen = ("motion_net",)
-    config.logs.sim_share = 0.0
+    config.logs.sim_share = 0.25
     config.loss.gain_weight = (0.0,) * 4
     config.loss.validity_weight = 0.1
     return config
