@@ -163,8 +163,7 @@ def test_data_parallel_loss_equals_single_device():
 
 def test_batch_loss_runs_motion_net_once_over_the_batch_as_each_segment_would():
     """batch_loss runs MotionNet over every segment's windows outside the vmap over
-    segments; each segment's loss terms equal its filter run alone (the layers' gradients
-    under the vmap: tests/test_nets.py)."""
+    segments; its loss terms and gradient equal each segment's filter run alone."""
     model = nets.make_model(tiny.get_model_config())
     params = jf.init_params(model, jax.random.key(0))
     batch = jax.tree.map(jax.numpy.asarray, synthetic_drive(25, batch=3, seed=5))
@@ -174,11 +173,23 @@ def test_batch_loss_runs_motion_net_once_over_the_batch_as_each_segment_would():
         terms = jax.vmap(lambda d: training.segment_loss(model, params, d, loss_config))(batch)
         return jax.tree.map(jax.numpy.mean, terms)
 
-    expected = jax.jit(per_segment)(params)
-    got = jax.jit(lambda p: training.batch_loss(model, p, batch, loss_config))(params)
+    def batched(params):
+        return training.batch_loss(model, params, batch, loss_config)
+
+    def total(loss):
+        def value(params):
+            terms = loss(params)
+            return terms.total, terms
+        return value
+
+    (_, expected), expected_grad = jax.jit(jax.value_and_grad(total(per_segment),
+                                                              has_aux=True))(params)
+    (_, got), grad = jax.jit(jax.value_and_grad(total(batched), has_aux=True))(params)
     for name in expected._fields:
         np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-6,
                                    err_msg=name)
+    for a, b in zip(jax.tree.leaves(expected_grad), jax.tree.leaves(grad), strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * float(np.max(np.abs(a))))
 
 
 def _checkpoint_steps(workdir: Path) -> set[int]:
