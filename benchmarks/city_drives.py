@@ -1,7 +1,7 @@
 """The learned filter and the tuned EKF on city drives that jaxfuse's simulator did not make.
 
 Usage: ``python benchmarks/city_drives.py [--drives 9] [--minutes 6] [--gnss_hz 5]
-[--seed 1] [--checkpoint CKPT] [--ekf_params EKF.json] [--out DIR] [--json PATH]``
+[--gga] [--seed 1] [--checkpoint CKPT] [--ekf_params EKF.json] [--out DIR] [--json PATH]``
 
 Each drive is made here with numpy alone, by models of its own (none of
 :mod:`jaxfuse.sim`), and written by hand as CSV in the open log format, so the reader's
@@ -13,7 +13,9 @@ error, 0.01 m/s steps, exactly 0 when stopped) and steering, with no acceleratio
 yaw-rate channel; a single-point receiver 60 ms late, its error Gauss-Markov (20 s, 0.8
 to 1.8 m in open sky, 4 to 9 m in canyon stretches) plus 0.25 m white and rare jumps,
 reporting an optimistic std, satellites, DOP and a Doppler speed and course (none below
-0.8 m/s) with the std of a 0.1 m/s Doppler noise.
+0.8 m/s) with the std of a 0.1 m/s Doppler noise. With ``--gga`` the same receiver reports
+what an NMEA GGA sentence holds: position, satellites, DOP and fix type, with no speed,
+course or std (the same drives otherwise).
 
 Each drive is read as ``python -m jaxfuse.evaluate --drive`` reads it (at the model's R).
 Whole-drive RMSE against the truth, every 100 Hz step, of the learned filter
@@ -40,6 +42,8 @@ from jaxfuse.baselines import ekf, run_method
 
 _MINUTES = flags.DEFINE_float("minutes", 6.0, "length of each drive, min")
 _GNSS_HZ = flags.DEFINE_float("gnss_hz", 5.0, "the receiver's rate, Hz")
+_GGA = flags.DEFINE_bool("gga", False, "the receiver reports position, satellites, DOP and "
+                         "fix type only (NMEA GGA): no speed, course or std")
 cli.uses(cli.CHECKPOINT, cli.EKF_PARAMS, cli.OUT, cli.JSON, cli.SEED, cli.DRIVES)
 
 DT = 0.001  # s, the generator's integration step
@@ -98,8 +102,9 @@ def _sample_times(rng, t, rate_hz, jitter):
 
 
 def write_city_drive(folder: Path, rng: np.random.Generator, duration_s: float,
-                     gnss_hz: float) -> None:
-    """One drive (see the module doc) as an open-format log in ``folder``."""
+                     gnss_hz: float, gga: bool = False) -> None:
+    """One drive (see the module doc) as an open-format log in ``folder``; ``gga``: its
+    receiver reports no speed, course or std."""
     folder.mkdir(parents=True, exist_ok=True)
     v, kappa = city_route(rng, duration_s)
     omega = v * kappa
@@ -162,12 +167,15 @@ def write_city_drive(folder: Path, rng: np.random.Generator, duration_s: float,
     course = np.where(speed < 0.8, np.nan, np.arctan2(north, east))
     std_h = sigma * rng.uniform(0.4, 0.8) + 0.3
     std_v = 0.1 * np.where(canyon, 3, 1)
+    std_psi = np.minimum(std_v / np.maximum(speed, 0.1), 3.0)
+    if gga:  # drawn all the same, so that the drives are the same ones
+        speed = course = std_h = std_v = std_psi = np.full(m, np.nan)
     _write(folder, "gnss.csv",
            ("t", "x", "y", "v", "psi", "std_x", "std_y", "std_v", "std_psi",
             "num_satellites", "dop", "solution_type"),
            np.column_stack([tg, np.interp(measured, t, x) + error[:, 0],
                             np.interp(measured, t, y) + error[:, 1], speed, course, std_h,
-                            std_h, std_v, np.minimum(std_v / np.maximum(speed, 0.1), 3.0),
+                            std_h, std_v, std_psi,
                             np.where(canyon, rng.integers(5, 10, m), rng.integers(12, 24, m)),
                             np.where(canyon, rng.uniform(1.8, 4.0, m), rng.uniform(0.6, 1.3, m)),
                             np.full(m, int(schema.SolutionType.SINGLE))]))
@@ -235,7 +243,7 @@ def main(argv):
     print("| drive | ours position / speed / heading (stopped) | tuned EKF |\n|---|---|---|")
     for d in range(cli.value_or(cli.DRIVES, 9)):
         folder = out / f"city_{d:03d}"
-        write_city_drive(folder, rng, _MINUTES.value * 60.0, _GNSS_HZ.value)
+        write_city_drive(folder, rng, _MINUTES.value * 60.0, _GNSS_HZ.value, _GGA.value)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", schema.InputWarning)  # the derived channels
             drive = evaluate.read_drive_at_model_rate(default.get_config(), folder)

@@ -9,6 +9,7 @@ import pytest
 from conftest import synthetic_drive
 from jaxfuse import filter as jf
 from jaxfuse import metrics, pretrained, schema
+from jaxfuse.io.logformat import read_log, write_drive
 
 NUM_CYCLES = 60
 
@@ -123,3 +124,41 @@ def test_bfloat16_features_move_the_shipped_model_by_centimetres(shipped):
     rounded, _ = _positions((bf16, params, run_bf16), drive)
     shift = np.hypot(*(rounded - reference).reshape(-1, 2).T)
     assert 0.0 < shift.max() < 0.05, shift.max()
+
+
+def test_a_receiver_without_course_holds_a_biased_gyro_through_its_track(tmp_path, shipped):
+    """36 s of 30 cm fixes with no course (an NMEA GGA logger) and a gyro 1.1 deg/s off:
+    read as they are, the heading has nothing to correct it and turns 0.7 rad away; read
+    through the open format, whose reader derives a course from the track of the fixes
+    (jaxfuse.io.course), it stays within 0.3 rad and ends within 0.15."""
+    model, params, run = shipped
+    drive = synthetic_drive(3 * NUM_CYCLES, seed=3)
+    imu, chassis = np.array(drive.frames.imu), np.array(drive.frames.chassis)
+    imu[:, schema.IMU_GZ] += 0.02
+    chassis[:, schema.CHASSIS_YAW_RATE] += 0.02
+    truth = np.asarray(schema.epoch_truth(drive))
+    z = np.array(drive.gnss.z)
+    noise = np.random.default_rng(0).normal(0, 0.3, (z.shape[0], 2))
+    z[:, :2] = np.where(np.isfinite(z[:, :2]), truth[:, :2] + noise, np.nan)
+    z[:, 3] = np.nan
+    silent = drive._replace(
+        frames=drive.frames._replace(imu=imu.astype(np.float32),
+                                     chassis=chassis.astype(np.float32)),
+        gnss=drive.gnss._replace(z=z.astype(np.float32),
+                                 std=np.full_like(drive.gnss.std, np.nan)))
+    with pytest.warns(schema.InputWarning, match="reports no course"):
+        derived = read_log(write_drive(silent, tmp_path)).drive
+
+    def heading_errors(d):
+        carry = jf.init_carry(model, jnp.asarray(d.initial_state))
+        cycles = schema.drive_cycles(d)
+        updated = []
+        for start in range(0, 3 * NUM_CYCLES, NUM_CYCLES):  # the module's compiled shape
+            part = jax.tree.map(lambda a, s=start: a[s:s + NUM_CYCLES], cycles)
+            carry, out = run(params, carry, part)
+            updated.append(np.asarray(out.updated)[:, 3])
+        return np.abs(np.angle(np.exp(1j * (np.concatenate(updated) - truth[:, 3]))))
+
+    assert heading_errors(silent)[-1] > 0.5
+    derived_errors = heading_errors(derived)
+    assert derived_errors.max() < 0.3 and derived_errors[-NUM_CYCLES:].max() < 0.15

@@ -114,10 +114,11 @@ was expected and what was found:
 
 It repairs, with an :class:`~jaxfuse.schema.InputWarning` naming the file: NaN IMU and
 chassis samples (interpolated and counted, :func:`jaxfuse.io.resample.fill_missing`),
-absent chassis channels (derived, :func:`derive_missing_chassis`), and an available GNSS
+absent chassis channels (derived, :func:`derive_missing_chassis`), an available GNSS
 row whose ``x`` or ``y`` is NaN: it is read as an epoch with no message (the warning
 names the column and the first data row; the schema's own check would only name an
-epoch index).
+epoch index), and a receiver that reports no course on any row: its course is derived
+from the track of its fixes (:mod:`jaxfuse.io.course`; :attr:`LogInfo.course_source`).
 """
 
 from __future__ import annotations
@@ -130,6 +131,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jaxfuse.io.course import MIN_PATH_M, WINDOW_S, course_from_fixes
 from jaxfuse.io.resample import (
     DEFAULT_RATE_HZ,
     LATENCY_SEARCH,
@@ -270,6 +272,9 @@ class LogInfo(NamedTuple):
       step_times: ``[T]`` clock time of each prediction step, s.
       epoch_times: ``[N]`` clock time of each epoch (the fixes' stamps), s.
       predictions_per_update: R.
+      course_source: where ``gnss.z``'s course came from: "receiver" (the gnss table's
+        ``psi``), "derived" (from the track of the fixes, the receiver reporting none:
+        :mod:`jaxfuse.io.course`) or "none" (neither).
     """
 
     meta: LogMeta
@@ -280,6 +285,7 @@ class LogInfo(NamedTuple):
     step_times: np.ndarray
     epoch_times: np.ndarray
     predictions_per_update: int
+    course_source: str = "receiver"
 
 
 class LogDrive(NamedTuple):
@@ -1018,6 +1024,8 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
             rows = slice(None) if rows is None else rows
             _check_heading_convention(files[stream], stream, *(table[c][rows] for c in
                                                                ("t", "x", "y", "psi", "v")))
+    course_source = _fill_course(files["gnss"], gnss, available, imu["t"],
+                                 imu_samples[:, IMU_CHANNELS.index("gz")])
     _check_frames(files, imu["t"], imu_samples, chassis["t"], chassis_samples, gnss, available,
                   truth)
     imu_values = resample(steps, imu["t"], imu_samples)
@@ -1051,8 +1059,28 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
         step_times=grid.step_times,
         epoch_times=grid.epoch_times,
         predictions_per_update=grid.predictions_per_update,
+        course_source=course_source,
     )
     return LogDrive(drive, info)
+
+
+def _fill_course(file: Path, gnss: dict[str, np.ndarray], available: np.ndarray,
+                 gyro_t: np.ndarray, gyro_z: np.ndarray) -> str:
+    """Derive ``gnss["psi"]`` from the track where the receiver reports no course on any
+    available row (:mod:`jaxfuse.io.course`), in place, with an InputWarning; returns
+    :attr:`LogInfo.course_source`."""
+    if np.isfinite(gnss["psi"][available]).any():
+        return "receiver"
+    xy = np.column_stack([gnss["x"], gnss["y"]])
+    derived = course_from_fixes(gnss["t"], xy, available, gyro_t, gyro_z)
+    count = int(np.isfinite(derived).sum())
+    warnings.warn(InputWarning(
+        f"{file}: column psi: the receiver reports no course; derived one from the track "
+        f"of the fixes on {count} of {int(available.sum())} available rows (where the car "
+        f"drove at least {MIN_PATH_M:g} m in the last {WINDOW_S:g} s; jaxfuse.io.course), "
+        f"since the learned filter corrects its heading only from a course"), stacklevel=3)
+    gnss["psi"] = derived
+    return "derived" if count else "none"
 
 
 def read_drive(path: str | os.PathLike, cycle: tuple[int, float] | None = None) -> Drive:
