@@ -686,3 +686,25 @@ def test_a_truth_with_dropouts_is_read_with_gaps_where_it_has_no_rows(tmp_path):
     expected[99:149] = expected[299:359] = True
     np.testing.assert_array_equal(missing, expected)
     np.testing.assert_array_equal(read.truth[~missing], drive.truth[~expected])
+
+
+@pytest.mark.parametrize("table", ["gnss", "truth"])
+@pytest.mark.parametrize("scale, found", [(1e-5, "degrees"), (1e-3, "kilometres"),
+                                          (1e3, "millimetres")])
+def test_positions_in_other_units_are_refused(tmp_path, table, scale, found):
+    """x and y as degrees of latitude and longitude (about 1e-5 of the metres the chassis
+    speed drives), kilometres or millimetres: refused, naming the columns and the likely
+    unit, rather than scored."""
+    drive = _turning_drive()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", schema.InputWarning)
+        read_drive(write_drive(drive, tmp_path / "metres"))
+
+    def scaled(values):
+        values[:, :2] *= scale
+        return values
+
+    folder = write_drive(_edited(drive, table, scaled), tmp_path / "other")
+    with pytest.raises(ValueError, match=rf"{table}.csv: columns x, y: expected metres .*"
+                                         rf"{found}"):
+        read_drive(folder)

@@ -89,6 +89,10 @@ was expected and what was found:
 * values out of physical range, which is how wrong units show (|speed| > 100 m/s
   suggests km/h, |angle| > 2 pi suggests degrees, a rate > 10 rad/s suggests deg/s, an
   acceleration > 100 m/s^2 suggests mm/s^2 or the like);
+* gnss or truth ``x, y`` in other units than metres (:func:`_check_position_units`): a
+  track, summed over chords of about 5 s, outside 1/3 to 3 times the distance the chassis
+  speed drives over the same stretches (degrees of latitude and longitude read about
+  1e-5 of it, millimetres 1000);
 * a chassis ``speed`` (or a wheel speed) in km/h below 100 km/h: over the moving part of
   the drive (reference above 1 m/s, at least 10 samples) its median ratio to the GNSS
   speed, the truth speed or the other chassis speeds (wheels for ``speed``, ``speed``
@@ -686,6 +690,65 @@ def _check_speed_units(chassis_file: Path, t, chassis: np.ndarray, references) -
                 )
 
 
+_CHORD_S = 5.0  # s between the positions whose distance the unit check compares
+_MIN_CHORD_M = 20.0  # m the chassis covers over a chord for it to count
+_MIN_TRACK_M = 100.0  # m of such chords the check needs
+_TRACK_RATIO = (1.0 / 3.0, 3.0)  # the positions' distance over the chassis', for metres
+
+
+def _track_ratio(t, x, y, chassis_t, distance) -> tuple[float, float] | None:
+    """(the positions' distance over the chassis', chassis metres compared): summed over
+    chords about :data:`_CHORD_S` long between finite positions, where the chassis covers
+    at least :data:`_MIN_CHORD_M`; None under :data:`_MIN_TRACK_M`. ``distance`` ``[K]``:
+    the chassis' cumulative distance at ``chassis_t``."""
+    ok = np.isfinite(x) & np.isfinite(y) & (t >= chassis_t[0]) & (t <= chassis_t[-1])
+    t, x, y = t[ok], x[ok], y[ok]
+    if t.size < 2:
+        return None
+    anchors = [0]
+    for i in range(1, t.size):
+        if t[i] - t[anchors[-1]] >= _CHORD_S:
+            anchors.append(i)
+    a = np.asarray(anchors)
+    chassis = np.diff(np.interp(t[a], chassis_t, distance))
+    chord = np.hypot(np.diff(x[a]), np.diff(y[a]))
+    counted = chassis >= _MIN_CHORD_M
+    if chassis[counted].sum() < _MIN_TRACK_M:
+        return None
+    return float(chord[counted].sum() / chassis[counted].sum()), float(chassis[counted].sum())
+
+
+def _check_position_units(files: dict, chassis_t, chassis: np.ndarray, gnss: dict,
+                          available: np.ndarray, truth: dict | None) -> None:
+    """Refuse fixes or a truth whose track is far from what the chassis speed drives: x
+    and y in degrees of latitude and longitude, or in millimetres or kilometres, rather
+    than metres east and north of the origin."""
+    speed = chassis[:, CHASSIS_SPEED]
+    if not np.all(np.isfinite(speed)):  # absent: the wheels' (derived from them later)
+        speed = chassis[:, CHASSIS_WHEELS].mean(axis=1)
+    if not np.all(np.isfinite(speed)):
+        return
+    speed = np.abs(speed)
+    distance = np.concatenate([[0.0], np.cumsum(np.diff(chassis_t) * 0.5 * (speed[1:]
+                                                                           + speed[:-1]))])
+    tables = [("gnss", {c: gnss[c][available] for c in ("t", "x", "y")})]
+    tables += [("truth", truth)] if truth is not None else []
+    low, high = _TRACK_RATIO
+    for stream, table in tables:
+        found = _track_ratio(table["t"], table["x"], table["y"], chassis_t, distance)
+        if found is None or low <= found[0] <= high:
+            continue
+        ratio, metres = found
+        guess = ("degrees of latitude and longitude (about 1e-5; convert them with "
+                 "jaxfuse.io.geodesy.geodetic_to_enu)" if ratio < 1e-4 else
+                 "kilometres (1e-3)?" if ratio < low else "feet (3.28)?" if ratio < 30 else
+                 "centimetres (100) or millimetres (1000)?")
+        raise ValueError(
+            f"{files[stream]}: columns x, y: expected metres east and north of the origin, "
+            f"got a track {ratio:.3g} times as long as the {metres:.0f} m that "
+            f"{files['chassis'].name}'s speed drives over the same stretches: {guess}")
+
+
 # Frame checks refuse only what is plainly a convention away from the schema's.
 _UP_FRACTION = 0.5  # of g: a median az below this is more than 60 deg from z up
 _MIN_TURNING_RAD = 1.0  # total heading change the yaw-rate check needs
@@ -1018,6 +1081,7 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
         references.append((f"truth speed ({files['truth'].name} column v)", truth["t"],
                            truth["v"]))
     _check_speed_units(files["chassis"], chassis["t"], chassis_samples, references)
+    _check_position_units(files, chassis["t"], chassis_samples, gnss, available, truth)
     # the headings first: the frame checks compare the yaw rates with them
     for stream, table, rows in (("gnss", gnss, available), ("truth", truth, None)):
         if table is not None:
