@@ -708,3 +708,23 @@ def test_positions_in_other_units_are_refused(tmp_path, table, scale, found):
     with pytest.raises(ValueError, match=rf"{table}.csv: columns x, y: expected metres .*"
                                          rf"{found}"):
         read_drive(folder)
+
+
+@pytest.mark.parametrize("stream, channels, scale, found", [
+    ("imu", (schema.IMU_GZ,), 4.0, "imu.csv: column gz: expected rad/s, got a yaw rate that "
+     "turns 4"),
+    ("chassis", (schema.CHASSIS_YAW_RATE,), 0.2, "chassis.csv: column yaw_rate: expected "
+     "rad/s, got a yaw rate that turns 0.2"),
+    ("imu", (0, 1, 2), 1.0 / 9.81, "imu.csv: column az: .* in units of g"),
+])
+def test_rates_and_forces_at_another_scale_are_refused(tmp_path, stream, channels, scale,
+                                                       found):
+    """A yaw rate that turns with the truth but 4 or 0.2 times as far (a scale or unit
+    the range check does not see, as deg/s on a gentle drive), an IMU in g."""
+    drive = _turning_drive()
+    values = np.array(getattr(drive.frames, stream))
+    values[:, list(channels)] *= scale
+    folder = write_drive(drive._replace(frames=drive.frames._replace(**{stream: values})),
+                         tmp_path)
+    with pytest.raises(ValueError, match=found):
+        read_drive(folder)

@@ -108,7 +108,8 @@ was expected and what was found:
   have it, or gravity on another axis), a gz or chassis ``yaw_rate`` whose turns run
   against the truth's heading (the GNSS course without a truth; correlation below -0.7
   over at least 1 rad of turning), an ax against the chassis speed's change (below
-  -0.7 over at least 5 m/s of change);
+  -0.7 over at least 5 m/s of change), or a gz or ``yaw_rate`` that turns with that
+  heading but more than 3 times as far or less than a third (deg/s: 57 times);
 * a gnss or truth ``psi`` that is not the ENU yaw of the rows' own direction of travel
   (:func:`_check_heading_convention`, over 20 m and 10 m driven above 3 m/s): pi/2
   minus it (a compass bearing, or x and y swapped) or a constant offset beyond 0.3 rad;
@@ -785,6 +786,25 @@ def _reversed_correlation(found, least: float) -> float | None:
     return correlation if correlation < -_SIGN_CORRELATION else None
 
 
+_SCALE_RANGE = (1.0 / 3.0, 3.0)  # the integrated rate over the reference's turns: rad/s
+
+
+def _plain_scale(found, least: float) -> float | None:
+    """The least-squares slope of :func:`_increments`' integrated signal on its
+    reference where the two plainly agree in sign (correlation above
+    :data:`_SIGN_CORRELATION`, reference increments of at least ``least`` in all) but
+    the scale is outside :data:`_SCALE_RANGE`, else None."""
+    if found is None or found[0].size < 5 or np.sum(np.abs(found[0])) < least:
+        return None
+    if np.std(found[0]) == 0 or np.std(found[1]) == 0:
+        return None
+    if float(np.corrcoef(found[0], found[1])[0, 1]) <= _SIGN_CORRELATION:
+        return None
+    # With an intercept: a gyro bias adds a constant to every integrated increment.
+    scale = float(np.cov(found[0], found[1])[0, 1] / np.var(found[0], ddof=1))
+    return None if _SCALE_RANGE[0] <= scale <= _SCALE_RANGE[1] else scale
+
+
 # m driven between the positions whose direction is compared: the truth's, and the
 # fixes' (metres of error each)
 _TRAVEL_BASELINE_M = {"truth": 10.0, "gnss": 20.0}
@@ -858,6 +878,8 @@ def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chass
         axis = max(medians, key=lambda c: abs(medians[c]))
         hint = ("z points down (an FRD or NED IMU: negate ay, az, gy and gz)"
                 if medians["az"] < -_UP_FRACTION * GRAVITY else
+                f"in units of g (multiply ax, ay and az by {GRAVITY:.2f})"
+                if 0.8 < medians["az"] < 1.2 else
                 f"gravity is on {axis} (rotate the IMU into x forward, y left, z up)")
         raise ValueError(
             f"{imu_file}: column az: expected about +{GRAVITY:.1f} m/s^2 (z up: a car at rest "
@@ -879,8 +901,15 @@ def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chass
         turning.append((files["chassis"], "yaw_rate", chassis_t,
                         chassis_samples[:, CHASSIS_YAW_RATE]))
     for file, column, t, values in turning:
-        correlation = _reversed_correlation(_increments(t, values, heading_t, heading, moving),
-                                            _MIN_TURNING_RAD)
+        found = _increments(t, values, heading_t, heading, moving)
+        scale = _plain_scale(found, _MIN_TURNING_RAD)
+        if scale is not None:
+            guess = ("deg/s (multiply by pi/180)" if 40.0 < scale < 80.0 else
+                     "another unit or a scale factor")
+            raise ValueError(
+                f"{file}: column {column}: expected rad/s, got a yaw rate that turns "
+                f"{scale:.3g} times as far as the {source} over the drive's turns: {guess}?")
+        correlation = _reversed_correlation(found, _MIN_TURNING_RAD)
         if correlation is not None:
             raise ValueError(
                 f"{file}: column {column}: expected a yaw rate counter-clockwise positive "
