@@ -490,31 +490,28 @@ def test_parquet_without_pyarrow_says_how_to_install_it(tmp_path, monkeypatch):
 # --- Rates and units ---------------------------------------------------------------------
 
 
-@pytest.mark.filterwarnings("ignore:.*yaw_rate absent")
-@pytest.mark.parametrize("interval", [0.2, 0.03])
-def test_an_imu_far_below_the_grid_rate_is_refused(tmp_path, interval):
-    _asynchronous_log(tmp_path, imu_interval=interval, gnss_latency_s=0.0)
-    rate = f"{1 / interval:.3g}"
-    with pytest.raises(ValueError, match=rf"imu.csv: column t: expected samples at 45 Hz or "
-                                         rf"more .* got {rate} Hz"):
-        read_drive(tmp_path)
-
-
-def test_a_chassis_bus_at_10_hz_is_read_and_a_slower_one_refused(tmp_path):
+@pytest.mark.parametrize("stream, channel, tolerance", [
+    ("imu", schema.IMU_GZ, 0.002),  # rad/s: a smooth yaw rate of 0.1 rad/s
+    ("chassis", schema.CHASSIS_SPEED, 0.1),  # m/s: 8 to 10 m/s with 0.02 m/s of noise
+])
+def test_a_stream_at_10_hz_is_read_and_a_slower_one_refused(tmp_path, stream, channel,
+                                                            tolerance):
+    """An IMU (a simulator stepping at 10 Hz) or a chassis bus at 10 Hz is interpolated
+    onto the 100 Hz grid; at 5 Hz it is refused."""
     drive = synthetic_drive(num_cycles=20, r=20)
     write_drive(drive, tmp_path)
-    lines = (tmp_path / "chassis.csv").read_text().splitlines()
-    (tmp_path / "chassis.csv").write_text("\n".join(lines[:1] + lines[1::10]) + "\n")  # 10 Hz
+    table = tmp_path / f"{stream}.csv"
+    lines = table.read_text().splitlines()
+    table.write_text("\n".join(lines[:1] + lines[1::10]) + "\n")  # 10 Hz
     read = read_log(tmp_path)
-    speed = schema.CHASSIS_SPEED
     written_t = np.cumsum(drive.frames.dt.astype(np.float64))
-    np.testing.assert_allclose(read.drive.frames.chassis[:, speed],
-                               np.interp(read.info.step_times, written_t,
-                                         drive.frames.chassis[:, speed]),
-                               atol=0.1)  # the synthetic speed's 0.02 m/s noise, smoothed
-    (tmp_path / "chassis.csv").write_text("\n".join(lines[:1] + lines[1::20]) + "\n")  # 5 Hz
-    with pytest.raises(ValueError, match=r"chassis.csv: column t: expected samples at 10 Hz "
-                                         r"or more .* got 5 Hz"):
+    written = getattr(drive.frames, stream)[:, channel]
+    np.testing.assert_allclose(getattr(read.drive.frames, stream)[:, channel],
+                               np.interp(read.info.step_times, written_t, written),
+                               atol=tolerance)
+    table.write_text("\n".join(lines[:1] + lines[1::20]) + "\n")  # 5 Hz
+    with pytest.raises(ValueError, match=rf"{stream}.csv: column t: expected samples at "
+                                         rf"10 Hz or more .* got 5 Hz"):
         read_drive(tmp_path)
 
 

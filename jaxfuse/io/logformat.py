@@ -97,9 +97,9 @@ was expected and what was found:
   the drive (reference above 1 m/s, at least 10 samples) its median ratio to the GNSS
   speed, the truth speed or the other chassis speeds (wheels for ``speed``, ``speed``
   for a wheel) lies in [3.0, 4.3], about the 3.6 of km/h to m/s;
-* an IMU stream sampled below :data:`MIN_RATE_FRACTION` of the prediction grid's rate
-  (a 5 Hz IMU, say), or a chassis stream below :data:`CHASSIS_MIN_RATE_HZ` (its channels
-  follow the car's motion, slower than 2 Hz, so a 10 to 50 Hz bus interpolates well):
+* an IMU or chassis stream sampled below :data:`MIN_RATE_HZ` (a 5 Hz IMU, say; their
+  channels follow the car's motion, slower than 2 Hz, so a 10 to 50 Hz stream
+  interpolates well):
   interpolating it onto the grid would invent the motion between its samples, so it is
   refused rather than silently smoothed (set ``rate_hz`` in meta.json to a rate the
   streams support);
@@ -207,12 +207,14 @@ GNSS_OPTIONAL_COLUMNS = ("available", "environment", "latency")
 TRUTH_COLUMNS = ("t", *STATE_NAMES)
 _INT_COLUMNS = ("solution_type", "available", "environment")
 
-MIN_RATE_FRACTION = 0.45  # of the grid's rate: slower IMU streams are refused
-# Chassis channels (speeds, steering, the ESC's filtered accelerations and yaw rate) carry
-# the car's motion, whose bandwidth is below ~2 Hz; many buses send them at 10 to 50 Hz.
+# IMU and chassis channels carry the car's motion, whose bandwidth is below ~2 Hz; many
+# buses send the chassis at 10 to 50 Hz, and simulators step their IMU at 10 to 20 Hz.
 # Three city drives' 50 Hz chassis thinned to 10 Hz and interpolated: position RMSE 3.142
-# against 3.143 m (learned filter), 2.187 against 2.188 m (tuned EKF). Slower is refused.
-CHASSIS_MIN_RATE_HZ = 10.0
+# against 3.143 m (learned filter), 2.187 against 2.188 m (tuned EKF); their 200 Hz IMU
+# thinned to 10 Hz: 3.751 / 3.138 / 4.222 against 3.748 / 3.137 / 4.217 m (learned
+# filter), 2.064 / 1.524 / 2.708 against 2.063 / 1.523 / 2.704 m (tuned EKF). Slower
+# streams are refused.
+MIN_RATE_HZ = 10.0
 KMH_PER_MS = 3.6
 _KMH_RATIO = (3.0, 4.3)  # a speed column this many times its reference reads km/h
 _MOVING_SPEED = 1.0  # m/s: reference speeds above it are the moving part of the drive
@@ -1012,8 +1014,8 @@ def _aligned_grid(meta: LogMeta, imu_t, chassis_t, gnss_t) -> Grid | None:
 
 
 def _model_grid(fix_t, t_lo: float, t_hi: float, rate_hz: float,
-                cycle: tuple[int, float] | None) -> tuple[Grid, float]:
-    """The resampled grid and its rate (Hz): at ``rate_hz``, unless the fix period there
+                cycle: tuple[int, float] | None) -> Grid:
+    """The resampled grid: at ``rate_hz``, unless the fix period there
     gives a number of steps per cycle that neither divides nor is divided by the model's R
     (a 4 Hz or 8 Hz receiver for a 5 Hz model). Then the cycle is every k-th fix or 1/m of
     a fix period (:func:`jaxfuse.io.resample.model_cycle`), still with epochs at the fixes'
@@ -1021,17 +1023,17 @@ def _model_grid(fix_t, t_lo: float, t_hi: float, rate_hz: float,
     steps (dt is data, as for a receiver whose fix times jitter)."""
     fix_t = np.asarray(fix_t, np.float64)
     if cycle is None or fix_t.size < 2:
-        return make_grid(fix_t, t_lo, t_hi, rate_hz=rate_hz), rate_hz
+        return make_grid(fix_t, t_lo, t_hi, rate_hz=rate_hz)
     r_model, cycle_s = cycle
     period = float(np.median(np.diff(fix_t)))
     if whole_ratio(max(1, round(period * rate_hz)), r_model):
-        return make_grid(fix_t, t_lo, t_hi, rate_hz=rate_hz), rate_hz
+        return make_grid(fix_t, t_lo, t_hi, rate_hz=rate_hz)
     keep_every, cycles_per_fix = model_cycle(period, cycle_s)
     length = period * keep_every / cycles_per_fix
     kept = thin_fixes(fix_t, keep_every, period)
     grid = make_grid(fix_t[kept], t_lo, t_hi, rate_hz=r_model / length, period=length)
     fix_index = np.where(grid.fix_index >= 0, kept[np.maximum(grid.fix_index, 0)], -1)
-    return grid._replace(fix_index=fix_index), r_model / length
+    return grid._replace(fix_index=fix_index)
 
 
 def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) -> LogDrive:
@@ -1082,14 +1084,10 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
         streams = [imu["t"], chassis["t"]] + ([truth["t"]] if truth is not None else [])
         t_lo = max(t[0] for t in streams)
         t_hi = min(t[-1] for t in streams)
-        grid, grid_rate = _model_grid(gnss["t"], t_lo, t_hi, meta.rate_hz, cycle)
-    else:  # the log's own grid: its own rate
-        grid_rate = 1.0 / float(np.median(np.diff(np.concatenate([[grid.initial_time],
-                                                                  grid.step_times]))))
-    _check_rate(files["imu"], imu["t"], MIN_RATE_FRACTION * grid_rate,
-                f"{MIN_RATE_FRACTION:g} of the {grid_rate:.3g} Hz prediction grid")
-    _check_rate(files["chassis"], chassis["t"], CHASSIS_MIN_RATE_HZ,
-                "the chassis' channels follow the car's motion, slower than 2 Hz")
+        grid = _model_grid(gnss["t"], t_lo, t_hi, meta.rate_hz, cycle)
+    for stream, table in (("imu", imu), ("chassis", chassis)):
+        _check_rate(files[stream], table["t"], MIN_RATE_HZ,
+                    "its channels follow the car's motion, slower than 2 Hz")
 
     steps = grid.step_times
     imu_samples = fill_missing(
