@@ -89,3 +89,24 @@ def test_a_log_without_course_reads_with_one_from_its_track(tmp_path):
     assert np.isfinite(course).sum() >= 0.8 * measured.sum()
     error = _angle_error(course, truth[:, 3])
     assert np.nanmax(np.abs(error)) < 0.01  # exact fixes: only the gyro's noise is left
+
+
+def test_a_reversed_gyro_is_refused_against_the_course_of_the_track(tmp_path):
+    """A log without truth whose receiver reports no course or speed (an NMEA GGA
+    logger): the frame check runs on the course derived from the track, with the
+    chassis' speed telling moving from standing."""
+    from test_io_logformat import _turning_drive
+
+    drive = _turning_drive()
+    z = np.array(drive.gnss.z)
+    measured = np.isfinite(z[:, 0])
+    z[:, :2] = np.where(measured[:, None], schema.epoch_truth(drive)[:, :2], np.nan)
+    z[:, 2:] = np.nan
+    imu = np.array(drive.frames.imu)
+    imu[:, schema.IMU_GZ] *= -1.0
+    folder = write_drive(drive._replace(gnss=drive.gnss._replace(z=z),
+                                        frames=drive.frames._replace(imu=imu)), tmp_path)
+    (folder / "truth.csv").unlink()
+    with pytest.warns(schema.InputWarning, match="reports no course"), \
+            pytest.raises(ValueError, match=r"column gz: .* against the GNSS course"):
+        read_log(folder)

@@ -721,17 +721,23 @@ def _track_ratio(t, x, y, chassis_t, distance) -> tuple[float, float] | None:
     return float(chord[counted].sum() / chassis[counted].sum()), float(chassis[counted].sum())
 
 
+def _chassis_speed(chassis: np.ndarray) -> np.ndarray | None:
+    """``[K]`` |speed| from chassis samples ``[K, 10]``: the ``speed`` channel, else the
+    wheels' mean (from which it is derived later); None where neither is given."""
+    speed = chassis[:, CHASSIS_SPEED]
+    if not np.all(np.isfinite(speed)):
+        speed = chassis[:, CHASSIS_WHEELS].mean(axis=1)
+    return np.abs(speed) if np.all(np.isfinite(speed)) else None
+
+
 def _check_position_units(files: dict, chassis_t, chassis: np.ndarray, gnss: dict,
                           available: np.ndarray, truth: dict | None) -> None:
     """Refuse fixes or a truth whose track is far from what the chassis speed drives: x
     and y in degrees of latitude and longitude, or in millimetres or kilometres, rather
     than metres east and north of the origin."""
-    speed = chassis[:, CHASSIS_SPEED]
-    if not np.all(np.isfinite(speed)):  # absent: the wheels' (derived from them later)
-        speed = chassis[:, CHASSIS_WHEELS].mean(axis=1)
-    if not np.all(np.isfinite(speed)):
+    speed = _chassis_speed(chassis)
+    if speed is None:
         return
-    speed = np.abs(speed)
     distance = np.concatenate([[0.0], np.cumsum(np.diff(chassis_t) * 0.5 * (speed[1:]
                                                                            + speed[:-1]))])
     tables = [("gnss", {c: gnss[c][available] for c in ("t", "x", "y")})]
@@ -892,7 +898,10 @@ def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chass
         source = f"truth heading ({files['truth'].name} column psi)"
     else:
         heading_t, heading = gnss["t"][available], gnss["psi"][available]
-        speed_t, speed = gnss["t"][available], gnss["v"][available]
+        # The chassis' speed where there is one: a GGA receiver reports none of its own.
+        chassis_speed = _chassis_speed(chassis_samples)
+        speed_t, speed = ((chassis_t, chassis_speed) if chassis_speed is not None else
+                          (gnss["t"][available], gnss["v"][available]))
         source = f"GNSS course ({files['gnss'].name} column psi)"
     heading = np.array(heading, np.float64)
     finite = np.isfinite(heading)
