@@ -312,14 +312,16 @@ def evaluate_real_drive(config, model, params, drive: schema.Drive, name: str, o
 
 
 def estimate_without_truth(config, model, params, drive: schema.Drive, t_initial: float,
-                           out_dir: Path, ekf_params_path: Path, agrobot_dir: Path) -> Path:
+                           out_dir: Path, ekf_params_path: Path, agrobot_dir: Path,
+                           position_offset: tuple[float, float] = (0.0, 0.0)) -> Path:
     """A drive with no truth (no batch axis): every method from the drive's first fix that
     gives a heading (:func:`jaxfuse.schema.start_from_fixes`), each told that its start
     is a fix's as training's perturbed starts are (``config.augment``: the learned filter
     dead-reckoned for ``perturbed_start_age_s``, the EKFs with the initial std
     ``initial_error_std``). Writes ``estimates.csv`` (each method's updated state at each
-    epoch, on the log's clock), ``trajectories.png`` and ``table.md`` (which says why
-    there are no errors); returns the CSV's path."""
+    epoch, on the log's clock and in its frame: ``position_offset``, the reader's
+    :attr:`jaxfuse.io.logformat.LogInfo.position_offset`, added back), ``trajectories.png``
+    and ``table.md`` (which says why there are no errors); returns the CSV's path."""
     from jaxfuse import plots  # matplotlib only when writing a report
 
     r = schema.predictions_per_update(drive)
@@ -340,12 +342,15 @@ def estimate_without_truth(config, model, params, drive: schema.Drive, t_initial
         state = metrics.frame_estimates(est.predicted, est.updated)[0][r - 1 :: r]
         if not method.has_heading:
             state[:, 3] = np.nan
+        state = state.astype(np.float64)
+        state[:, :2] += position_offset
         columns += list(state.T)
         header += [f"{key}_{name}" for name in ("x", "y", "v", "psi")]
     csv = out_dir / "estimates.csv"
     np.savetxt(csv, np.column_stack(columns), delimiter=",", header=",".join(header),
                comments="", fmt="%.6f")
     x, y, v, psi = np.asarray(drive.initial_state, np.float64)
+    x, y = x + position_offset[0], y + position_offset[1]
     table = (
         f"{cycle_note(drive)}The log has no truth, so no error is computed. Every method "
         f"starts at t = {epoch_times[0] - float(np.sum(drive.frames.dt[:r])):.3f} s, at the "
@@ -395,17 +400,19 @@ def _workdir_of(checkpoint: Path) -> Path:
     return checkpoint.parent if checkpoint.name in ("best", "checkpoints") else checkpoint
 
 
-def read_log_at_model_rate(config, path) -> tuple[schema.Drive, float]:
+def read_log_at_model_rate(config, path):
     """An open-format log (:func:`jaxfuse.io.read_log`) brought to the model's R as
     training on logs reads it (:func:`jaxfuse.io.segments.conform`): a 10 Hz receiver's
     every other fix, a 1 Hz one's fixes with four empty cycles between, a 4 Hz one's fixes
-    each ending a cycle of R steps; with the initial state's time on the log's clock (s)."""
+    each ending a cycle of R steps; with the reader's
+    :class:`jaxfuse.io.logformat.LogInfo` (the initial state's time on the log's clock,
+    the offset taken off its positions)."""
     from jaxfuse import io, training_data
     from jaxfuse.io import segments
 
     rate_hz, r = training_data.rates(config)
     log = io.read_log(path, (r, r / rate_hz))
-    return segments.conform(log.drive, str(path), rate_hz, r), log.info.t_initial
+    return segments.conform(log.drive, str(path), rate_hz, r), log.info
 
 
 def read_drive_at_model_rate(config, path) -> schema.Drive:
@@ -481,11 +488,11 @@ def main(argv):
             drive, name = io.read_comma2k19_segment(_COMMA2K19.value, gnss_rate=5.0).drive, (
                 "comma2k19")
         else:
-            drive, t_initial = read_log_at_model_rate(config, _DRIVE.value)
+            drive, info = read_log_at_model_rate(config, _DRIVE.value)
             name = "drive"
             if not np.isfinite(drive.truth).any():
-                estimate_without_truth(config, model, params, drive, t_initial, out,
-                                       ekf_path, agrobot_dir)
+                estimate_without_truth(config, model, params, drive, info.t_initial, out,
+                                       ekf_path, agrobot_dir, info.position_offset)
                 return
         evaluate_real_drive(config, model, params, drive, name, out, ekf_path, agrobot_dir)
         return

@@ -174,8 +174,9 @@ def test_a_drive_without_truth_gets_every_methods_estimates_from_its_first_fix(
     # Two baselines keep the compiles few; the learned filter runs at its three rates.
     monkeypatch.setattr(evaluate, "baseline_methods", lambda *paths: {
         "gnss": gnss.method(), "ekf_tuned": ekf.tuned_method(ekf.paper_params())})
+    offset = (512000.0, 4123000.0)  # a UTM log's, re-centred by the reader: added back
     csv = evaluate.estimate_without_truth(default_config(), model, params, drive, 100.0,
-                                          tmp_path, Path("unused"), Path("unused"))
+                                          tmp_path, Path("unused"), Path("unused"), offset)
     table = np.genfromtxt(csv, delimiter=",", names=True)
     first = int(np.flatnonzero(drive.gnss.available)[0])
     assert table.size == (31 - first - 1) // 10 * 10
@@ -183,8 +184,8 @@ def test_a_drive_without_truth_gets_every_methods_estimates_from_its_first_fix(
                                rtol=0, atol=1e-6)
     for key in ("ekf_tuned", "ours_5hz", "ours_1hz"):
         assert all(np.isfinite(table[f"{key}_{c}"]).all() for c in "x y v psi".split())
-        error = np.hypot(table[f"{key}_x"][0] - drive.gnss.z[first, 0],
-                         table[f"{key}_y"][0] - drive.gnss.z[first, 1])
+        error = np.hypot(table[f"{key}_x"][0] - offset[0] - drive.gnss.z[first, 0],
+                         table[f"{key}_y"][0] - offset[1] - drive.gnss.z[first, 1])
         assert error < 5.0  # one cycle on from the fix it started at, at 8 to 10 m/s
     assert "no truth, so no error is computed" in (tmp_path / "table.md").read_text()
     assert (tmp_path / "trajectories.png").stat().st_size > 10_000

@@ -725,3 +725,35 @@ def test_rates_and_forces_at_another_scale_are_refused(tmp_path, stream, channel
                          tmp_path)
     with pytest.raises(ValueError, match=found):
         read_drive(folder)
+
+
+def test_positions_far_from_the_origin_are_recentred_to_keep_millimetres(tmp_path):
+    """UTM-like coordinates (4,000 km north), where float32 keeps 0.25 m: the reader
+    takes a whole-kilometre offset off, says so, and reads the drive it reads without."""
+    drive = _turning_drive()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", schema.InputWarning)
+        plain = read_log(write_drive(drive, tmp_path / "plain")).drive
+    folder = write_drive(drive, tmp_path / "utm")
+    shift = (512345.0, 4123456.0)
+    for name in ("gnss.csv", "truth.csv"):
+        lines = (folder / name).read_text().splitlines()
+        header = lines[0].split(",")
+        rows = []
+        for line in lines[1:]:
+            cells = line.split(",")
+            for column, value in zip(("x", "y"), shift, strict=True):
+                i = header.index(column)
+                cells[i] = repr(float(cells[i]) + value)
+            rows.append(",".join(cells))
+        (folder / name).write_text("\n".join([lines[0], *rows]) + "\n")
+    with pytest.warns(schema.InputWarning, match=r"gnss.csv: columns x, y: positions up to "
+                                                 r".* re-centred on east 512000 m, north "
+                                                 r"4123000 m"):
+        log = read_log(folder)
+    assert log.info.position_offset == (512000.0, 4123000.0)
+    residual = np.float32([345.0, 456.0])
+    np.testing.assert_allclose(log.drive.gnss.z[:, :2], plain.gnss.z[:, :2] + residual,
+                               atol=1e-3)
+    np.testing.assert_allclose(log.drive.truth[:, :2], plain.truth[:, :2] + residual,
+                               atol=1e-3)

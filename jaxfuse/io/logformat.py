@@ -282,6 +282,10 @@ class LogInfo(NamedTuple):
       course_source: where ``gnss.z``'s course came from: "receiver" (the gnss table's
         ``psi``), "derived" (from the track of the fixes, the receiver reporting none:
         :mod:`jaxfuse.io.course`) or "none" (neither).
+      position_offset: (east, north) m taken off every x and y of the log (the drive's
+        frame starts there), so that float32 keeps millimetres; add it back to map an
+        estimate to the log's frame. (0, 0) for positions within
+        :data:`MAX_PLAIN_POSITION_M` of the origin.
     """
 
     meta: LogMeta
@@ -293,6 +297,7 @@ class LogInfo(NamedTuple):
     epoch_times: np.ndarray
     predictions_per_update: int
     course_source: str = "receiver"
+    position_offset: tuple[float, float] = (0.0, 0.0)
 
 
 class LogDrive(NamedTuple):
@@ -691,6 +696,31 @@ def _check_speed_units(chassis_file: Path, t, chassis: np.ndarray, references) -
                     f"({found[1]} samples above {_MOVING_SPEED:g} m/s); are the units km/h "
                     f"({KMH_PER_MS} times m/s)?"
                 )
+
+
+# float32 (the drive's dtype) spaces values 1 mm apart at 8 km, 0.5 m at 4,000 km (UTM
+# northings); positions further out are re-centred on a whole kilometre near the first.
+MAX_PLAIN_POSITION_M = 8192.0
+
+
+def _recentre(file: Path, tables: list[dict]) -> tuple[float, float]:
+    """Take a whole-kilometre offset off every table's ``x`` and ``y`` (in place) where
+    any lies beyond :data:`MAX_PLAIN_POSITION_M`, with an InputWarning; returns it."""
+    largest = max(float(np.nanmax(np.abs(np.concatenate([t["x"], t["y"]])), initial=0.0))
+                  for t in tables)
+    if largest <= MAX_PLAIN_POSITION_M:
+        return 0.0, 0.0
+    first = next(np.array([t["x"][i], t["y"][i]]) for t in tables
+                 for i in np.flatnonzero(np.isfinite(t["x"]) & np.isfinite(t["y"]))[:1])
+    offset = tuple(float(v) for v in np.round(first / 1000.0) * 1000.0)
+    for t in tables:
+        t["x"], t["y"] = t["x"] - offset[0], t["y"] - offset[1]
+    warnings.warn(InputWarning(
+        f"{file}: columns x, y: positions up to {largest:.3g} m from the origin, where "
+        f"float32 keeps only {float(np.spacing(np.float32(largest))):.2g} m; re-centred on "
+        f"east {offset[0]:.0f} m, north {offset[1]:.0f} m (LogInfo.position_offset, which "
+        f"evaluate --drive adds back to the estimates it writes)"), stacklevel=3)
+    return offset
 
 
 _CHORD_S = 5.0  # s between the positions whose distance the unit check compares
@@ -1126,6 +1156,7 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
                                                                ("t", "x", "y", "psi", "v")))
     course_source = _fill_course(files["gnss"], gnss, available, imu["t"],
                                  imu_samples[:, IMU_CHANNELS.index("gz")])
+    position_offset = _recentre(files["gnss"], [gnss] + ([truth] if truth is not None else []))
     _check_frames(files, imu["t"], imu_samples, chassis["t"], chassis_samples, gnss, available,
                   truth)
     imu_values = resample(steps, imu["t"], imu_samples)
@@ -1160,6 +1191,7 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
         epoch_times=grid.epoch_times,
         predictions_per_update=grid.predictions_per_update,
         course_source=course_source,
+        position_offset=position_offset,
     )
     return LogDrive(drive, info)
 
