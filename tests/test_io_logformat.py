@@ -757,3 +757,14 @@ def test_positions_far_from_the_origin_are_recentred_to_keep_millimetres(tmp_pat
                                atol=1e-3)
     np.testing.assert_allclose(log.drive.truth[:, :2], plain.truth[:, :2] + residual,
                                atol=1e-3)
+
+
+@pytest.mark.filterwarnings("ignore:.*yaw_rate absent")
+def test_fixes_on_another_clock_than_the_truth_are_refused(tmp_path):
+    """Fixes stamped 1.5 s late (a clock offset, as GPS time against UTC): beyond the
+    latency search, where they match the truth exactly; refused, with the offset."""
+    _asynchronous_log(tmp_path, fix_delay=1.5)
+    with pytest.raises(ValueError, match=r"gnss.csv: column t: expected the fixes on "
+                                         r"truth.csv's clock, got fixes that match it best "
+                                         r"1\.5 s late"):
+        read_log(tmp_path)

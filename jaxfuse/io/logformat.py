@@ -113,6 +113,9 @@ was expected and what was found:
 * a gnss or truth ``psi`` that is not the ENU yaw of the rows' own direction of travel
   (:func:`_check_heading_convention`, over 20 m and 10 m driven above 3 m/s): pi/2
   minus it (a compass bearing, or x and y swapped) or a constant offset beyond 0.3 rad;
+* fixes on another clock than the truth's, where the latency estimate shows it: at the
+  edge of its range, and more than a second away the fixes match the truth at under half
+  the RMS (GPS time against UTC, 18 s);
 * a ``gnss_latency_s`` or ``latency`` outside [0, 1] s, ``solution_type`` or
   ``environment`` outside their enums, negative std, satellites or DOP, ``available``
   other than 0/1.
@@ -969,6 +972,29 @@ def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chass
             f"the IMU)?")
 
 
+_CLOCK_SEARCH = np.arange(-60.0, 60.0 + 1e-9, 0.1)  # s: shifts tried for a clock offset
+_MIN_CLOCK_OFFSET_S = 1.0  # beyond any latency: the streams are on different clocks
+
+
+def _check_clock_offset(gnss_file: Path, truth_file: Path, fix_t, fix_en, truth_t, truth_en,
+                        latency_rms: float) -> None:
+    """Refuse fixes that match the truth far better shifted by more than a second than
+    at any latency: their clock differs from the truth's (GPS time is 18 s ahead of
+    UTC), and no filter can use them so."""
+    errors = fix_rms(fix_t, fix_en, truth_t, truth_en, _CLOCK_SEARCH)
+    if not np.any(np.isfinite(errors)):
+        return
+    best = int(np.nanargmin(errors))
+    shift = float(_CLOCK_SEARCH[best])
+    if abs(shift) > _MIN_CLOCK_OFFSET_S and errors[best] < 0.5 * latency_rms:
+        raise ValueError(
+            f"{gnss_file}: column t: expected the fixes on {truth_file.name}'s clock, got "
+            f"fixes that match it best {abs(shift):.1f} s {'late' if shift > 0 else 'early'}"
+            f" ({errors[best]:.3g} m RMS, against {latency_rms:.3g} m at any latency in "
+            f"[{LATENCY_SEARCH[0]:g}, {LATENCY_SEARCH[-1]:g}] s): the streams' clocks differ "
+            f"(GPS time runs 18 s ahead of UTC); put every stream on one clock")
+
+
 def _latency(meta: LogMeta, folder: Path, files: dict, gnss: dict, available: np.ndarray,
              truth: dict | None) -> tuple[np.ndarray, str, float]:
     """Per-row fix latency, its source and its one value (NaN for a column); see the
@@ -1010,6 +1036,8 @@ def _latency(meta: LogMeta, folder: Path, files: dict, gnss: dict, available: np
                 note = "" if value == estimate else f", clipped from {estimate:.3f} s"
                 edge = LATENCY_SEARCH[[1, -2]]
                 if not edge[0] < estimate < edge[1]:
+                    _check_clock_offset(gnss_file, files["truth"], gnss["t"][ok], fix_en,
+                                        truth["t"], truth_en, float(np.nanmin(errors)))
                     note += (f"; the best shift is at the edge of the search range "
                              f"[{LATENCY_SEARCH[0]:g}, {LATENCY_SEARCH[-1]:g}] s, so the "
                              f"fixes or the truth may be off in time")
