@@ -168,3 +168,30 @@ def main_job(tmp_path_factory):
     finally:
         flags.FLAGS.unparse_flags()
     return workdir, out.getvalue()
+
+
+def turning_drive():
+    """A 20 s drive circling through 7 rad at a varying yaw rate and speed (30 m/s of
+    change in all), its IMU and chassis in the schema's frame (x forward, y left, z up)
+    and its truth and fixes consistent with them."""
+    drive = synthetic_drive(100, seed=5)
+    t = np.asarray(drive.frames.dt).size
+    speed = 8.0 + 4.0 * np.sin(np.linspace(0.0, 12.0, t))
+    yaw_rate = 0.35 + 0.1 * np.cos(np.linspace(0.0, 5.0, t))
+    psi0 = float(drive.initial_state[3])
+    heading = psi0 + np.cumsum(yaw_rate * 0.01)
+    before = np.concatenate([[psi0], heading[:-1]])
+    x, y = np.cumsum(np.cos(before) * speed * 0.01), np.cumsum(np.sin(before) * speed * 0.01)
+    truth = np.stack([x, y, speed, np.angle(np.exp(1j * heading))], -1)
+    imu, chassis = np.array(drive.frames.imu), np.array(drive.frames.chassis)
+    imu[:, 0], imu[:, schema.IMU_GZ] = np.gradient(speed, 0.01), yaw_rate
+    chassis[:, schema.CHASSIS_SPEED] = speed
+    chassis[:, 1:5] = speed[:, None]
+    chassis[:, schema.CHASSIS_YAW_RATE] = yaw_rate
+    z = np.array(drive.gnss.z)
+    fixes = truth[19::20] + np.random.default_rng(5).normal(0, 1, z.shape) * [0.3, 0.3, 0.1, 0.02]
+    z = np.where(np.isnan(z), np.nan, fixes).astype(np.float32)
+    return drive._replace(frames=drive.frames._replace(imu=imu, chassis=chassis),
+                          truth=truth.astype(np.float32),
+                          initial_state=np.float32([0.0, 0.0, speed[0], psi0]),
+                          gnss=drive.gnss._replace(z=z))

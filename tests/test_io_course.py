@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from conftest import synthetic_drive
+from conftest import synthetic_drive, turning_drive
 from jaxfuse import schema
 from jaxfuse.io.course import course_from_fixes
 from jaxfuse.io.logformat import read_log, write_drive
@@ -95,9 +95,7 @@ def test_a_reversed_gyro_is_refused_against_the_course_of_the_track(tmp_path):
     """A log without truth whose receiver reports no course or speed (an NMEA GGA
     logger): the frame check runs on the course derived from the track, with the
     chassis' speed telling moving from standing."""
-    from test_io_logformat import _turning_drive
-
-    drive = _turning_drive()
+    drive = turning_drive()
     z = np.array(drive.gnss.z)
     measured = np.isfinite(z[:, 0])
     z[:, :2] = np.where(measured[:, None], schema.epoch_truth(drive)[:, :2], np.nan)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import synthetic_drive
+from conftest import synthetic_drive, turning_drive
 from jaxfuse import schema
 from jaxfuse.io.logformat import GNSS_COLUMNS, read_drive, read_log, write_drive
 
@@ -555,33 +555,6 @@ def test_speeds_in_m_s_pass_the_unit_check(tmp_path):
     np.testing.assert_array_equal(back.frames.chassis, drive.frames.chassis)
 
 
-def _turning_drive():
-    """A 20 s drive circling through 7 rad at a varying yaw rate and speed (30 m/s of
-    change in all), its IMU and chassis in the schema's frame (x forward, y left, z up)
-    and its truth and fixes consistent with them."""
-    drive = synthetic_drive(100, seed=5)
-    t = np.asarray(drive.frames.dt).size
-    speed = 8.0 + 4.0 * np.sin(np.linspace(0.0, 12.0, t))
-    yaw_rate = 0.35 + 0.1 * np.cos(np.linspace(0.0, 5.0, t))
-    psi0 = float(drive.initial_state[3])
-    heading = psi0 + np.cumsum(yaw_rate * 0.01)
-    before = np.concatenate([[psi0], heading[:-1]])
-    x, y = np.cumsum(np.cos(before) * speed * 0.01), np.cumsum(np.sin(before) * speed * 0.01)
-    truth = np.stack([x, y, speed, np.angle(np.exp(1j * heading))], -1)
-    imu, chassis = np.array(drive.frames.imu), np.array(drive.frames.chassis)
-    imu[:, 0], imu[:, schema.IMU_GZ] = np.gradient(speed, 0.01), yaw_rate
-    chassis[:, schema.CHASSIS_SPEED] = speed
-    chassis[:, 1:5] = speed[:, None]
-    chassis[:, schema.CHASSIS_YAW_RATE] = yaw_rate
-    z = np.array(drive.gnss.z)
-    fixes = truth[19::20] + np.random.default_rng(5).normal(0, 1, z.shape) * [0.3, 0.3, 0.1, 0.02]
-    z = np.where(np.isnan(z), np.nan, fixes).astype(np.float32)
-    return drive._replace(frames=drive.frames._replace(imu=imu, chassis=chassis),
-                          truth=truth.astype(np.float32),
-                          initial_state=np.float32([0.0, 0.0, speed[0], psi0]),
-                          gnss=drive.gnss._replace(z=z))
-
-
 @pytest.mark.parametrize("stream, flip, truth, column, found", [
     ("imu", (1, 2, 4, 5), True, "imu.csv: column az", "z points down"),  # an FRD IMU
     ("imu", (schema.IMU_GZ,), True, "imu.csv: column gz", "turns against the truth heading"),
@@ -593,7 +566,7 @@ def _turning_drive():
 def test_channels_in_another_frame_are_refused_naming_the_column(tmp_path, stream, flip,
                                                                  truth, column, found):
     """Against the truth's heading, or the GNSS course where the log has no truth."""
-    drive = _turning_drive()
+    drive = turning_drive()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", schema.InputWarning)
         read_drive(write_drive(drive, tmp_path / "as_is"))  # the schema's frame reads
@@ -612,7 +585,7 @@ def test_a_gnss_course_with_gaps_is_unwrapped_across_them(tmp_path, every):
     """Without a truth, courses missing every 2nd or 4th epoch (as below a receiver's course
     speed) while the car circles through +-pi: the yaw rate reads as it is, and is refused
     reversed."""
-    drive = _turning_drive()
+    drive = turning_drive()
     z = np.array(drive.gnss.z)
     z[::every, 3] = np.nan
     drive = drive._replace(gnss=drive.gnss._replace(z=z))
@@ -658,7 +631,7 @@ def _quarter_turned(s):
     ("truth", _quarter_turned, r"offset by a constant -1\.57 rad"),
 ])
 def test_a_heading_in_another_convention_is_refused(tmp_path, table, edit, found):
-    folder = write_drive(_edited(_turning_drive(), table, edit), tmp_path / "log")
+    folder = write_drive(_edited(turning_drive(), table, edit), tmp_path / "log")
     pattern = rf"{table}\.csv: column psi: expected the ENU yaw.*{found}"
     with pytest.raises(ValueError, match=pattern):
         read_drive(folder)
@@ -692,7 +665,7 @@ def test_positions_in_other_units_are_refused(tmp_path, table, scale, found):
     """x and y as degrees of latitude and longitude (about 1e-5 of the metres the chassis
     speed drives), kilometres or millimetres: refused, naming the columns and the likely
     unit, rather than scored."""
-    drive = _turning_drive()
+    drive = turning_drive()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", schema.InputWarning)
         read_drive(write_drive(drive, tmp_path / "metres"))
@@ -718,7 +691,7 @@ def test_rates_and_forces_at_another_scale_are_refused(tmp_path, stream, channel
                                                        found):
     """A yaw rate that turns with the truth but 4 or 0.2 times as far (a scale or unit
     the range check does not see, as deg/s on a gentle drive), an IMU in g."""
-    drive = _turning_drive()
+    drive = turning_drive()
     values = np.array(getattr(drive.frames, stream))
     values[:, list(channels)] *= scale
     folder = write_drive(drive._replace(frames=drive.frames._replace(**{stream: values})),
@@ -730,7 +703,7 @@ def test_rates_and_forces_at_another_scale_are_refused(tmp_path, stream, channel
 def test_positions_far_from_the_origin_are_recentred_to_keep_millimetres(tmp_path):
     """UTM-like coordinates (4,000 km north), where float32 keeps 0.25 m: the reader
     takes a whole-kilometre offset off, says so, and reads the drive it reads without."""
-    drive = _turning_drive()
+    drive = turning_drive()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", schema.InputWarning)
         plain = read_log(write_drive(drive, tmp_path / "plain")).drive

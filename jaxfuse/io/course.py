@@ -58,14 +58,15 @@ def course_from_fixes(t: np.ndarray, xy: np.ndarray, usable: np.ndarray,
     window = max(window_s, (MIN_FIXES - 0.5) * float(np.median(np.diff(ts))))
     # A fix exactly one window back is out, whatever the float noise of the stamps.
     first = np.searchsorted(ts, ts - window + 1e-6, side="right")
-    span = int(np.max(np.arange(ts.size) - first)) + 1
+    rows = np.arange(ts.size)
+    span = int(np.max(rows - first)) + 1
     # Sums over each fix's window, centred on that fix so that clock and map origins
     # cost no precision; the window is at most `span` fixes, added by shifted slices.
     sums = np.zeros((7, ts.size))  # n, t, tt, x, tx, y, ty
     squares = np.zeros((2, ts.size))  # xx, yy
     for k in range(span):
-        inside = np.arange(ts.size) - k >= first
-        j = np.maximum(np.arange(ts.size) - k, 0)
+        inside = rows - k >= first
+        j = np.maximum(rows - k, 0)
         dt, dp = ts[j] - ts, ps[j] - ps
         terms = np.stack([np.ones_like(dt), dt, dt * dt, dp[:, 0], dt * dp[:, 0],
                           dp[:, 1], dt * dp[:, 1]])

@@ -706,17 +706,19 @@ def _check_speed_units(chassis_file: Path, t, chassis: np.ndarray, references) -
 MAX_PLAIN_POSITION_M = 8192.0
 
 
-def _recentre(file: Path, tables: list[dict]) -> tuple[float, float]:
+def _recentre(file: Path, tables: list[tuple[dict, np.ndarray]]) -> tuple[float, float]:
     """Take a whole-kilometre offset off every table's ``x`` and ``y`` (in place) where
-    any lies beyond :data:`MAX_PLAIN_POSITION_M`, with an InputWarning; returns it."""
-    largest = max(float(np.nanmax(np.abs(np.concatenate([t["x"], t["y"]])), initial=0.0))
-                  for t in tables)
+    any of its ``rows`` (bool, ``[K]``: the available fixes, every truth row) lies beyond
+    :data:`MAX_PLAIN_POSITION_M`, with an InputWarning; returns it. The offset is the
+    first such row's position, rounded."""
+    xy = np.concatenate([np.column_stack([t["x"][rows], t["y"][rows]]) for t, rows in tables])
+    xy = xy[np.all(np.isfinite(xy), axis=1)]
+    largest = float(np.max(np.abs(xy), initial=0.0))
     if largest <= MAX_PLAIN_POSITION_M:
         return 0.0, 0.0
-    first = next(np.array([t["x"][i], t["y"][i]]) for t in tables
-                 for i in np.flatnonzero(np.isfinite(t["x"]) & np.isfinite(t["y"]))[:1])
+    first = xy[0]
     offset = tuple(float(v) for v in np.round(first / 1000.0) * 1000.0)
-    for t in tables:
+    for t, _ in tables:
         t["x"], t["y"] = t["x"] - offset[0], t["y"] - offset[1]
     warnings.warn(InputWarning(
         f"{file}: columns x, y: positions up to {largest:.3g} m from the origin, where "
@@ -741,11 +743,7 @@ def _track_ratio(t, x, y, chassis_t, distance) -> tuple[float, float] | None:
     t, x, y = t[ok], x[ok], y[ok]
     if t.size < 2:
         return None
-    anchors = [0]
-    for i in range(1, t.size):
-        if t[i] - t[anchors[-1]] >= _CHORD_S:
-            anchors.append(i)
-    a = np.asarray(anchors)
+    a = np.unique(np.searchsorted(t, np.arange(t[0], t[-1], _CHORD_S)))  # about 5 s apart
     chassis = np.diff(np.interp(t[a], chassis_t, distance))
     chord = np.hypot(np.diff(x[a]), np.diff(y[a]))
     counted = chassis >= _MIN_CHORD_M
@@ -815,16 +813,21 @@ def _increments(t, values, ref_t, ref, moving) -> tuple[np.ndarray, np.ndarray] 
     return np.diff(ref)[close], integrated[close]
 
 
-def _reversed_correlation(found, least: float) -> float | None:
-    """The correlation of :func:`_increments`' pair where the integrated signal plainly
-    runs against its reference (below -:data:`_SIGN_CORRELATION`, over reference
-    increments of at least ``least`` in all), else None."""
+def _correlation(found, least: float) -> float | None:
+    """The correlation of :func:`_increments`' pair, over reference increments of at
+    least ``least`` in all; None where there are too few or either side is constant."""
     if found is None or found[0].size < 5 or np.sum(np.abs(found[0])) < least:
         return None
     if np.std(found[0]) == 0 or np.std(found[1]) == 0:
         return None
-    correlation = float(np.corrcoef(found[0], found[1])[0, 1])
-    return correlation if correlation < -_SIGN_CORRELATION else None
+    return float(np.corrcoef(found[0], found[1])[0, 1])
+
+
+def _reversed_correlation(found, least: float) -> float | None:
+    """:func:`_correlation` where the integrated signal plainly runs against its
+    reference (below -:data:`_SIGN_CORRELATION`), else None."""
+    correlation = _correlation(found, least)
+    return correlation if correlation is not None and correlation < -_SIGN_CORRELATION else None
 
 
 _SCALE_RANGE = (1.0 / 3.0, 3.0)  # the integrated rate over the reference's turns: rad/s
@@ -832,14 +835,10 @@ _SCALE_RANGE = (1.0 / 3.0, 3.0)  # the integrated rate over the reference's turn
 
 def _plain_scale(found, least: float) -> float | None:
     """The least-squares slope of :func:`_increments`' integrated signal on its
-    reference where the two plainly agree in sign (correlation above
-    :data:`_SIGN_CORRELATION`, reference increments of at least ``least`` in all) but
-    the scale is outside :data:`_SCALE_RANGE`, else None."""
-    if found is None or found[0].size < 5 or np.sum(np.abs(found[0])) < least:
-        return None
-    if np.std(found[0]) == 0 or np.std(found[1]) == 0:
-        return None
-    if float(np.corrcoef(found[0], found[1])[0, 1]) <= _SIGN_CORRELATION:
+    reference where the two plainly agree in sign (:func:`_correlation` above
+    :data:`_SIGN_CORRELATION`) but the scale is outside :data:`_SCALE_RANGE`, else None."""
+    correlation = _correlation(found, least)
+    if correlation is None or correlation <= _SIGN_CORRELATION:
         return None
     # With an intercept: a gyro bias adds a constant to every integrated increment.
     scale = float(np.cov(found[0], found[1])[0, 1] / np.var(found[0], ddof=1))
@@ -1184,7 +1183,8 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
                                                                ("t", "x", "y", "psi", "v")))
     course_source = _fill_course(files["gnss"], gnss, available, imu["t"],
                                  imu_samples[:, IMU_CHANNELS.index("gz")])
-    position_offset = _recentre(files["gnss"], [gnss] + ([truth] if truth is not None else []))
+    position_offset = _recentre(files["gnss"], [(gnss, available)] + (
+        [(truth, np.ones(truth["t"].size, bool))] if truth is not None else []))
     _check_frames(files, imu["t"], imu_samples, chassis["t"], chassis_samples, gnss, available,
                   truth)
     imu_values = resample(steps, imu["t"], imu_samples)
