@@ -510,8 +510,25 @@ def test_a_stream_at_10_hz_is_read_and_a_slower_one_refused(tmp_path, stream, ch
                                np.interp(read.info.step_times, written_t, written),
                                atol=tolerance)
     table.write_text("\n".join(lines[:1] + lines[1::20]) + "\n")  # 5 Hz
-    with pytest.raises(ValueError, match=rf"{stream}.csv: column t: expected samples at "
-                                         rf"10 Hz or more .* got 5 Hz"):
+    with pytest.raises(ValueError, match=rf"{stream}.csv: column t: expected seconds and "
+                                         rf"samples at 10 Hz or more .* got 5 Hz"):
+        read_drive(tmp_path)
+
+
+@pytest.mark.parametrize("scale, unit", [(1e3, "milliseconds"), (1e6, "microseconds"),
+                                         (1e9, "nanoseconds")])
+def test_times_in_another_unit_are_refused_naming_it(tmp_path, scale, unit):
+    """A logger's stamps in ms, us or ns on every stream: refused at the first stream's
+    rate check, naming the unit that gives it a sensor's rate."""
+    write_drive(synthetic_drive(num_cycles=10, r=20), tmp_path)
+    for table in tmp_path.glob("*.csv"):
+        lines = table.read_text().splitlines()
+        t = lines[0].split(",").index("t")
+        rows = [line.split(",") for line in lines[1:]]
+        for row in rows:
+            row[t] = repr(float(row[t]) * scale)
+        table.write_text("\n".join([lines[0], *(",".join(row) for row in rows)]) + "\n")
+    with pytest.raises(ValueError, match=rf"column t: expected seconds .* t looks like {unit}"):
         read_drive(tmp_path)
 
 

@@ -102,7 +102,8 @@ was expected and what was found:
   interpolates well):
   interpolating it onto the grid would invent the motion between its samples, so it is
   refused rather than silently smoothed (set ``rate_hz`` in meta.json to a rate the
-  streams support);
+  streams support); times in milliseconds, microseconds or nanoseconds fail this check
+  first, and the message names the unit that would give the stream a sensor's rate;
 * IMU or chassis channels in another frame convention where the drive shows it plainly
   (:func:`_check_frames`): a median az below half of g (z down, as NED and FRD IMUs
   have it, or gravity on another axis), a gz or chassis ``yaw_rate`` whose turns run
@@ -646,6 +647,10 @@ def _check_gnss(file: Path, table: dict[str, np.ndarray]) -> np.ndarray:
     return available
 
 
+_TIME_UNITS = (("milliseconds", 1e-3), ("microseconds", 1e-6), ("nanoseconds", 1e-9))
+_MAX_SENSOR_RATE_HZ = 4000.0  # above any car IMU's output rate
+
+
 def _check_rate(file: Path, t: np.ndarray, minimum_hz: float, why: str) -> None:
     """Refuse a stream sampled below ``minimum_hz`` (``why``: what that minimum is)."""
     if t.size < 2:
@@ -653,11 +658,16 @@ def _check_rate(file: Path, t: np.ndarray, minimum_hz: float, why: str) -> None:
     interval = float(np.median(np.diff(t)))
     rate = 1.0 / interval
     if rate < minimum_hz:
+        # Loggers stamp in ms, us or ns as often as in s: name the unit whose rate fits.
+        units = [f"; t looks like {unit} (divide it by {1.0 / to_s:.0e} on every stream)"
+                 for unit, to_s in _TIME_UNITS
+                 if minimum_hz <= 1.0 / (interval * to_s) <= _MAX_SENSOR_RATE_HZ]
         raise ValueError(
-            f"{file}: column t: expected samples at {minimum_hz:.3g} Hz or more ({why}), got "
-            f"{rate:.3g} Hz (median interval {1e3 * interval:.4g} ms): interpolating it "
-            f"onto the grid would invent the motion between samples (resample it upstream, "
-            f"or set rate_hz in meta.json to a rate the streams support)"
+            f"{file}: column t: expected seconds and samples at {minimum_hz:.3g} Hz or more "
+            f"({why}), got {rate:.3g} Hz (median interval {interval:.4g} s): interpolating "
+            f"it onto the grid would invent the motion between samples (resample it "
+            f"upstream, or set rate_hz in meta.json to a rate the streams support)"
+            + (units[0] if units else "")
         )
 
 
