@@ -654,6 +654,44 @@ def test_a_heading_in_another_convention_is_refused(tmp_path, table, edit, found
         read_drive(folder)
 
 
+def _integrated(s, to=1.0):
+    """The heading as an INS or simulator integrates it over turns (no wrapping), in rad
+    from 4 pi on, or scaled by ``to`` (degrees)."""
+    finite = np.isfinite(s[:, 3])
+    s[finite, 3] = (np.unwrap(s[finite, 3]) + 4 * np.pi) * to
+    return s
+
+
+@pytest.mark.parametrize("table", ["truth", "gnss"])
+def test_a_yaw_integrated_over_turns_is_wrapped_and_in_degrees_refused(tmp_path, table):
+    drive = turning_drive()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", schema.InputWarning)
+        plain = read_drive(write_drive(drive, tmp_path / "plain"))
+    def integrated(to=1.0):
+        edited = _edited(drive, table, lambda s: _integrated(s, to))
+        if table == "truth":  # the truth's first row is the initial state's
+            start = np.array(drive.initial_state)
+            start[3] = edited.truth[0, 3] - np.angle(np.exp(1j * (drive.truth[0, 3] - start[3])))
+            edited = edited._replace(initial_state=start)
+        return edited
+
+    folder = write_drive(integrated(), tmp_path / "integrated")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        read = read_drive(folder)
+    assert any(f"{table}.csv: column psi:" in str(w.message) and "integrated over turns"
+               in str(w.message) for w in caught)
+    for got, expected in ((read.truth, plain.truth), (read.gnss.z, plain.gnss.z)):
+        np.testing.assert_array_equal(np.isfinite(got), np.isfinite(expected))
+        same = np.isfinite(expected[:, 3])
+        np.testing.assert_allclose(np.cos(got[same, 3] - expected[same, 3]), 1.0, atol=1e-9)
+    folder = write_drive(integrated(180.0 / np.pi), tmp_path / "degrees")
+    with pytest.raises(ValueError, match=rf"{table}.csv: column psi: expected \|value\| <= "
+                                         rf"6.283 rad, .*are the units degrees"):
+        read_drive(folder)
+
+
 def test_a_truth_with_dropouts_is_read_with_gaps_where_it_has_no_rows(tmp_path):
     drive = synthetic_drive(num_cycles=30, r=20)
     write_drive(drive, tmp_path)

@@ -88,7 +88,11 @@ was expected and what was found:
   are interpolated and NaN truth rows left out, see below), infinite values anywhere;
 * values out of physical range, which is how wrong units show (|speed| > 100 m/s
   suggests km/h, |angle| > 2 pi suggests degrees, a rate > 10 rad/s suggests deg/s, an
-  acceleration > 100 m/s^2 suggests mm/s^2 or the like);
+  acceleration > 100 m/s^2 suggests mm/s^2 or the like); a gnss or truth ``psi`` beyond
+  2 pi is read as a yaw in rad integrated over turns where it shows it
+  (:func:`_wrap_unwrapped_heading`: no jumps between rows, turns as the gyro does and,
+  wrapped, follows the direction of travel; wrapped with an InputWarning), else refused
+  as degrees;
 * gnss or truth ``x, y`` in other units than metres (:func:`_check_position_units`): a
   track, summed over chords of about 5 s, outside 1/3 to 3 times the distance the chassis
   speed drives over the same stretches (degrees of latitude and longitude read about
@@ -244,10 +248,8 @@ _RANGES = {
     ("chassis", "accel_lateral"): (MAX_ACCEL, "m/s^2", "not m/s^2"),
     ("chassis", "yaw_rate"): (MAX_RATE, "rad/s", "deg/s"),
     ("gnss", "v"): (MAX_SPEED, "m/s", "km/h"),
-    ("gnss", "psi"): (MAX_ANGLE, "rad", "degrees"),
     ("gnss", "std_psi"): (MAX_ANGLE, "rad", "degrees"),
     ("truth", "v"): (MAX_SPEED, "m/s", "km/h"),
-    ("truth", "psi"): (MAX_ANGLE, "rad", "degrees"),
 }
 
 
@@ -863,28 +865,22 @@ _AGREEMENT = 0.8  # mean resultant length of two angles that plainly agree
 _DISAGREEMENT = 0.5  # and below which they do not
 
 
-def _check_heading_convention(file: Path, stream: str, t, x, y, psi, v) -> None:
-    """Refuse a ``psi`` column that is not the ENU yaw of the positions' direction of
-    travel where the drive shows it plainly: a compass bearing (clockwise from north,
-    so pi/2 - yaw, or x and y swapped) or a constant offset. Both are common when logs
-    are converted, and a filter fed them takes every heading fix as wild or follows it.
-
-    Args:
-      file: the table, for the message.
-      stream: "truth" or "gnss" (:data:`_TRAVEL_BASELINE_M`).
-      t, x, y, psi, v: ``[K]`` the rows' times (s), positions (m), headings (rad) and
-        speeds (m/s); rows with a NaN are left out.
-    """
+def _travel_agreement(stream: str, t, x, y, psi, v) -> tuple[float, float, float, float] | None:
+    """How ``psi`` agrees with the direction of travel of ``x, y`` over baselines of
+    :data:`_TRAVEL_BASELINE_M` above :data:`_TRAVEL_SPEED` (``[K]`` rows, NaN rows left
+    out): (mean resultant length of heading minus travel, its mean angle, the same for
+    pi/2 minus the heading, how much the travel stayed one direction); None where the
+    drive drives too little to tell."""
     ok = np.isfinite(x) & np.isfinite(y) & np.isfinite(psi) & np.isfinite(v)
     t, x, y, psi, v = (np.asarray(a, np.float64)[ok] for a in (t, x, y, psi, v))
     if t.size < 10:
-        return
+        return None
     driven = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(y)))])
     ahead = np.searchsorted(driven, driven + _TRAVEL_BASELINE_M[stream])
     rows = np.flatnonzero((ahead < t.size) & (np.abs(v) > _TRAVEL_SPEED))
     rows = rows[t[ahead[rows]] - t[rows] < 10.0]  # no gap between
     if rows.size < 10:
-        return
+        return None
     far = ahead[rows]
     travel = np.arctan2(y[far] - y[rows], x[far] - x[rows])
     heading = np.angle(np.exp(1j * psi[rows]) + np.exp(1j * psi[far]))  # mid-baseline
@@ -897,7 +893,81 @@ def _check_heading_convention(file: Path, stream: str, t, x, y, psi, v) -> None:
     same, offset = agreement(forward - travel)
     mirrored, _ = agreement(forward + travel - np.pi / 2)
     turned = float(np.abs(np.mean(np.exp(1j * travel))))  # 1: one direction all along
-    if same >= _AGREEMENT and abs(offset) < 0.3:
+    return same, offset, mirrored, turned
+
+
+def _follows_travel(found: tuple[float, float, float, float] | None) -> bool:
+    return found is not None and found[0] >= _AGREEMENT and abs(found[1]) < 0.3
+
+
+def _wrap_unwrapped_heading(file: Path, stream: str, table: dict[str, np.ndarray], rows,
+                            imu_t: np.ndarray, gz: np.ndarray) -> None:
+    """Wrap a ``psi`` column beyond +-2 pi into [-pi, pi) in ``table`` where it reads as a
+    yaw in rad integrated over turns (an INS's or a simulator's), with an InputWarning:
+    no jump above pi between rows, its turns those of the gyro's ``gz`` (a slope within
+    1/3 to 3, where degrees read 57), and, wrapped, following the direction of travel.
+    Refused otherwise (degrees, a wild value, or too little driving to tell).
+
+    Args:
+      file, stream: the table, for the message, and "gnss" or "truth".
+      table: its columns; ``rows``: those to read (the available fixes).
+      imu_t, gz: ``[K]`` the IMU's times (s) and yaw rates (rad/s, NaN repaired).
+    """
+    psi = table["psi"]
+    beyond = np.abs(np.nan_to_num(psi)) > MAX_ANGLE
+    if not beyond.any():
+        return
+    row = int(np.argmax(beyond))
+    t, x, y, v = (table[c][rows] for c in ("t", "x", "y", "v"))
+    heading = psi[rows]
+    steps = np.abs(np.diff(heading[np.isfinite(heading)]))
+    jump = float(steps.max()) if steps.size else 0.0
+    found = scale = None
+    if jump <= np.pi:  # an integrated yaw has no jumps of 2 pi
+        found = _travel_agreement(stream, t, x, y, np.angle(np.exp(1j * heading)), v)
+        turns = _increments(imu_t, gz, t, heading, np.abs(v) > _MOVING_SPEED)
+        correlation = _correlation(turns, _MIN_TURNING_RAD)
+        if correlation is not None and abs(correlation) > _SIGN_CORRELATION:
+            scale = abs(float(np.cov(turns[0], turns[1])[0, 1] / np.var(turns[0], ddof=1)))
+    plain = scale is not None and _SCALE_RANGE[0] <= scale <= _SCALE_RANGE[1]
+    if not (plain and _follows_travel(found)):
+        how = (f"it jumps by {jump:.3g} between rows" if jump > np.pi else
+               "the drive turns too little to tell" if scale is None else
+               f"the gyro's gz turns {scale:.3g} times as far" if not plain else
+               "the drive is too short or slow to tell" if found is None else
+               f"wrapped it does not follow the direction of travel of x, y (agreement "
+               f"{found[0]:.2f})")
+        raise ValueError(
+            f"{file}: column psi: expected |value| <= {MAX_ANGLE:.4g} rad, got {psi[row]} at "
+            f"data row {row + 1} (are the units degrees? A yaw in rad integrated over turns "
+            f"is read where it turns as the gyro does and, wrapped, follows the direction of "
+            f"travel; here {how})")
+    warnings.warn(InputWarning(
+        f"{file}: column psi: {int(beyond.sum())} value(s) beyond +-2 pi (the first "
+        f"{psi[row]:.4g} at data row {row + 1}) read as a yaw in rad integrated over turns "
+        f"(it turns {scale:.2f} times as far as the gyro's gz and, wrapped, follows the "
+        f"direction of travel: agreement {found[0]:.2f}); wrapped into [-pi, pi)"),
+        stacklevel=3)
+    table["psi"] = np.angle(np.exp(1j * psi))
+
+
+def _check_heading_convention(file: Path, stream: str, t, x, y, psi, v) -> None:
+    """Refuse a ``psi`` column that is not the ENU yaw of the positions' direction of
+    travel where the drive shows it plainly: a compass bearing (clockwise from north,
+    so pi/2 - yaw, or x and y swapped) or a constant offset. Both are common when logs
+    are converted, and a filter fed them takes every heading fix as wild or follows it.
+
+    Args:
+      file: the table, for the message.
+      stream: "truth" or "gnss" (:data:`_TRAVEL_BASELINE_M`).
+      t, x, y, psi, v: ``[K]`` the rows' times (s), positions (m), headings (rad) and
+        speeds (m/s); rows with a NaN are left out.
+    """
+    found = _travel_agreement(stream, t, x, y, psi, v)
+    if found is None:
+        return
+    same, offset, mirrored, turned = found
+    if _follows_travel(found):
         return
     if mirrored >= _AGREEMENT and same < _DISAGREEMENT and turned < 0.9:
         raise ValueError(
@@ -1189,6 +1259,8 @@ def read_log(path: str | os.PathLike, cycle: tuple[int, float] | None = None) ->
     for stream, table, rows in (("gnss", gnss, available), ("truth", truth, None)):
         if table is not None:
             rows = slice(None) if rows is None else rows
+            _wrap_unwrapped_heading(files[stream], stream, table, rows, imu["t"],
+                                    imu_samples[:, IMU_GZ])
             _check_heading_convention(files[stream], stream, *(table[c][rows] for c in
                                                                ("t", "x", "y", "psi", "v")))
     course_source = _fill_course(files["gnss"], gnss, available, imu["t"],
