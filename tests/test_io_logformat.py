@@ -755,6 +755,18 @@ def test_rates_and_forces_at_another_scale_are_refused(tmp_path, stream, channel
         read_drive(folder)
 
 
+def test_an_imu_without_gravity_is_refused_naming_it(tmp_path):
+    """A simulator's linear acceleration (gravity taken out): named as such, not as
+    gravity on another axis."""
+    drive = turning_drive()
+    imu = np.array(drive.frames.imu)
+    imu[:, 2] -= schema.GRAVITY
+    folder = write_drive(drive._replace(frames=drive.frames._replace(imu=imu)), tmp_path)
+    with pytest.raises(ValueError, match=r"imu.csv: column az: .* no axis holds gravity: a "
+                                         r"linear acceleration with gravity taken out"):
+        read_drive(folder)
+
+
 def test_positions_far_from_the_origin_are_recentred_to_keep_millimetres(tmp_path):
     """UTM-like coordinates (4,000 km north), where float32 keeps 0.25 m: the reader
     takes a whole-kilometre offset off, says so, and reads the drive it reads without."""

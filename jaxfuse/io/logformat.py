@@ -110,7 +110,7 @@ was expected and what was found:
   first, and the message names the unit that would give the stream a sensor's rate;
 * IMU or chassis channels in another frame convention where the drive shows it plainly
   (:func:`_check_frames`): a median az below half of g (z down, as NED and FRD IMUs
-  have it, or gravity on another axis), a gz or chassis ``yaw_rate`` whose turns run
+  have it, gravity on another axis, or taken out as a simulator's linear acceleration), a gz or chassis ``yaw_rate`` whose turns run
   against the truth's heading (the GNSS course without a truth; correlation below -0.7
   over at least 1 rad of turning), an ax against the chassis speed's change (below
   -0.7 over at least 5 m/s of change), or a gz or ``yaw_rate`` that turns with that
@@ -1000,6 +1000,10 @@ def _check_frames(files: dict, imu_t: np.ndarray, imu_samples: np.ndarray, chass
                 if medians["az"] < -_UP_FRACTION * GRAVITY else
                 f"in units of g (multiply ax, ay and az by {GRAVITY:.2f})"
                 if 0.8 < medians["az"] < 1.2 else
+                f"no axis holds gravity: a linear acceleration with gravity taken out? (the "
+                f"format wants the specific force an IMU measures: add {GRAVITY:.2f} to az "
+                f"only if the car drove on the level)"
+                if max(abs(m) for m in medians.values()) < _UP_FRACTION * GRAVITY else
                 f"gravity is on {axis} (rotate the IMU into x forward, y left, z up)")
         raise ValueError(
             f"{imu_file}: column az: expected about +{GRAVITY:.1f} m/s^2 (z up: a car at rest "
