@@ -110,9 +110,10 @@ was expected and what was found:
   first, and the message names the unit that would give the stream a sensor's rate;
 * IMU or chassis channels in another frame convention where the drive shows it plainly
   (:func:`_check_frames`): a median az below half of g (z down, as NED and FRD IMUs
-  have it, gravity on another axis, or taken out as a simulator's linear acceleration), a gz or chassis ``yaw_rate`` whose turns run
-  against the truth's heading (the GNSS course without a truth; correlation below -0.7
-  over at least 1 rad of turning), an ax against the chassis speed's change (below
+  have it, gravity on another axis, or taken out as a simulator's linear acceleration),
+  a gz or chassis ``yaw_rate`` whose turns run against the truth's heading (the GNSS
+  course without a truth; correlation below -0.7 over at least 1 rad of turning), an ax
+  against the chassis speed's change (below
   -0.7 over at least 5 m/s of change), or a gz or ``yaw_rate`` that turns with that
   heading but more than 3 times as far or less than a third (deg/s: 57 times);
 * a gnss or truth ``psi`` that is not the ENU yaw of the rows' own direction of travel
