@@ -113,9 +113,9 @@ was expected and what was found:
   have it, gravity on another axis, or taken out as a simulator's linear acceleration),
   a gz or chassis ``yaw_rate`` whose turns run against the truth's heading (the GNSS
   course without a truth; correlation below -0.7 over at least 1 rad of turning), an ax
-  against the chassis speed's change (below
-  -0.7 over at least 5 m/s of change), or a gz or ``yaw_rate`` that turns with that
-  heading but more than 3 times as far or less than a third (deg/s: 57 times);
+  against the chassis speed's change (below -0.7 over at least 5 m/s of change), or a gz
+  or ``yaw_rate`` that turns with that heading but more than 3 times as far or less than
+  a third (deg/s: 57 times);
 * a gnss or truth ``psi`` that is not the ENU yaw of the rows' own direction of travel
   (:func:`_check_heading_convention`, over 20 m and 10 m driven above 3 m/s): pi/2
   minus it (a compass bearing, or x and y swapped) or a constant offset beyond 0.3 rad;
