@@ -542,14 +542,17 @@ def _with_chassis(drive: schema.Drive, scale_speed: float = 1.0, scale_wheels: f
 @pytest.mark.parametrize(
     ("scale_speed", "scale_wheels", "without", "message"),
     [
-        (3.6, 1.0, (), r"column speed: expected m/s, got 3.6\d times the GNSS speed"),
-        (3.6, 3.6, (), r"column speed: .* times the GNSS speed"),
-        (3.6, 3.6, ("gnss_v",), r"column speed: .* times the truth speed"),
-        (3.6, 1.0, ("gnss_v", "truth"), r"column speed: .* times the wheel speeds"),
-        (1.0, 3.6, ("gnss_v", "truth"), r"column wheel_fl: .* times the chassis speed"),
-        (1.0, 3.6, (), r"column wheel_fl: .* times the GNSS speed"),
+        (3.6, 1.0, (), r"column speed: expected m/s, got 3.6\d times the GNSS speed.*km/h"),
+        (3.6, 3.6, (), r"column speed: .* times the GNSS speed.*km/h"),
+        (3.6, 3.6, ("gnss_v",), r"column speed: .* times the truth speed.*km/h"),
+        (3.6, 1.0, ("gnss_v", "truth"), r"column speed: .* times the wheel speeds.*km/h"),
+        (1.0, 3.6, ("gnss_v", "truth"), r"column wheel_fl: .* times the chassis speed.*km/h"),
+        (1.0, 3.6, (), r"column wheel_fl: .* times the GNSS speed.*km/h"),
+        (1.0, 1.0 / 0.3, (), r"column wheel_fl: .* km/h .*, or is it the wheel's angular "
+                             r"speed in rad/s"),
     ],
-    ids=["vs-gnss", "all-kmh", "vs-truth", "vs-wheels", "wheels-kmh", "wheels-vs-gnss"],
+    ids=["vs-gnss", "all-kmh", "vs-truth", "vs-wheels", "wheels-kmh", "wheels-vs-gnss",
+         "wheels-rad-s"],
 )
 def test_a_speed_in_kmh_below_100_is_detected(tmp_path, scale_speed, scale_wheels, without,
                                               message):
@@ -561,7 +564,7 @@ def test_a_speed_in_kmh_below_100_is_detected(tmp_path, scale_speed, scale_wheel
             _edit(tmp_path, "gnss.csv", "v", row, "nan")
     if "truth" in without:
         (tmp_path / "truth.csv").unlink()
-    with pytest.raises(ValueError, match=r"chassis.csv: " + message + r".*km/h"):
+    with pytest.raises(ValueError, match=r"chassis.csv: " + message):
         read_drive(tmp_path)
 
 

@@ -710,7 +710,10 @@ def _check_speed_units(chassis_file: Path, t, chassis: np.ndarray, references) -
                     f"{chassis_file}: column {CHASSIS_CHANNELS[channel]}: expected m/s, got "
                     f"{found[0]:.2f} times the {name} over the moving part of the drive "
                     f"({found[1]} samples above {_MOVING_SPEED:g} m/s); are the units km/h "
-                    f"({KMH_PER_MS} times m/s)?"
+                    f"({KMH_PER_MS} times m/s)"
+                    + ("" if channel == CHASSIS_SPEED else
+                       ", or is it the wheel's angular speed in rad/s (multiply by the tyre's "
+                       "rolling radius, about 0.3 m)") + "?"
                 )
 
 
