@@ -856,9 +856,14 @@ def _plain_scale(found, least: float) -> float | None:
     correlation = _correlation(found, least)
     if correlation is None or correlation <= _SIGN_CORRELATION:
         return None
-    # With an intercept: a gyro bias adds a constant to every integrated increment.
-    scale = float(np.cov(found[0], found[1])[0, 1] / np.var(found[0], ddof=1))
+    scale = _slope(found)
     return None if _SCALE_RANGE[0] <= scale <= _SCALE_RANGE[1] else scale
+
+
+def _slope(found) -> float:
+    """The least-squares slope of :func:`_increments`' integrated signal on its reference,
+    with an intercept: a gyro bias adds a constant to every integrated increment."""
+    return float(np.cov(found[0], found[1])[0, 1] / np.var(found[0], ddof=1))
 
 
 # m driven between the positions whose direction is compared: the truth's, and the
@@ -932,7 +937,7 @@ def _wrap_unwrapped_heading(file: Path, stream: str, table: dict[str, np.ndarray
         turns = _increments(imu_t, gz, t, heading, np.abs(v) > _MOVING_SPEED)
         correlation = _correlation(turns, _MIN_TURNING_RAD)
         if correlation is not None and abs(correlation) > _SIGN_CORRELATION:
-            scale = abs(float(np.cov(turns[0], turns[1])[0, 1] / np.var(turns[0], ddof=1)))
+            scale = abs(_slope(turns))
     plain = scale is not None and _SCALE_RANGE[0] <= scale <= _SCALE_RANGE[1]
     if not (plain and _follows_travel(found)):
         how = (f"it jumps by {jump:.3g} between rows" if jump > np.pi else
