@@ -528,7 +528,8 @@ def test_times_in_another_unit_are_refused_naming_it(tmp_path, scale, unit):
         for row in rows:
             row[t] = repr(float(row[t]) * scale)
         table.write_text("\n".join([lines[0], *(",".join(row) for row in rows)]) + "\n")
-    with pytest.raises(ValueError, match=rf"column t: expected seconds .* t looks like {unit}"):
+    with pytest.raises(ValueError, match=rf"column t: expected seconds .* if t is in {unit} "
+                                         rf"\(the stream would be 100 Hz\)"):
         read_drive(tmp_path)
 
 

@@ -661,8 +661,10 @@ def _check_rate(file: Path, t: np.ndarray, minimum_hz: float, why: str) -> None:
     interval = float(np.median(np.diff(t)))
     rate = 1.0 / interval
     if rate < minimum_hz:
-        # Loggers stamp in ms, us or ns as often as in s: name the unit whose rate fits.
-        units = [f"; t looks like {unit} (divide it by {1.0 / to_s:.0e} on every stream)"
+        # Loggers stamp in ms, us or ns as often as in s: name the unit whose rate fits,
+        # as a condition (a 1 or 2 Hz stream in seconds reads as 1 or 2 kHz in ms).
+        units = [f"; if t is in {unit} (the stream would be {1.0 / (interval * to_s):.4g} "
+                 f"Hz), divide it by {1.0 / to_s:.0e} on every stream"
                  for unit, to_s in _TIME_UNITS
                  if minimum_hz <= 1.0 / (interval * to_s) <= _MAX_SENSOR_RATE_HZ]
         raise ValueError(
