@@ -234,13 +234,15 @@ def main(argv):
             f"--ekf_params: no tuned EKF at {ekf_path}; the main job (train.py) fits it into "
             f"WORKDIR/baselines, or fit one with `python -m jaxfuse.baselines.fit_ekf "
             f"--config configs/default.py --out EKF.json`")
-    methods = {"ours": evaluate.learned_method(model, params),
-               "ekf_tuned": ekf.tuned_method(ekf.load_params(ekf_path))}
+    tuned = ekf.tuned_method(ekf.load_params(ekf_path))
+    capped, free = evaluate.learned_methods(model, params, tuned)
+    methods = {"ours": capped, "ours_free": free, "ekf_tuned": tuned}
     rng = np.random.default_rng(cli.value_or(cli.SEED, 1))
     scratch = tempfile.TemporaryDirectory()
     out = Path(cli.value_or(cli.OUT, scratch.name))
     results = {}
-    print("| drive | ours position / speed / heading (stopped) | tuned EKF |\n|---|---|---|")
+    print("| drive | ours position / speed / heading (stopped) | ours, no EKF ceiling | tuned EKF |"
+          "\n|---|---|---|---|")
     for d in range(cli.value_or(cli.DRIVES, 9)):
         folder = out / f"city_{d:03d}"
         write_city_drive(folder, rng, _MINUTES.value * 60.0, _GNSS_HZ.value, _GGA.value)

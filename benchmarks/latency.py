@@ -60,7 +60,8 @@ from jaxfuse import filter as jf
 from jaxfuse.baselines import agrobot, ekf
 
 TORCH_AVAILABLE = common.torch_available()
-METHODS = ("ours", "ours_bf16", "ours_exported", "ekf_paper", "ekf_tuned", "agrobot")
+METHODS = ("ours", "ours_bf16", "ours_exported", "ours_ceiling", "ekf_paper", "ekf_tuned",
+           "agrobot")
 
 _METHODS = flags.DEFINE_list("latency_methods", list(METHODS),
                              f"which methods to time, of {', '.join(METHODS)} (torch_ours "
@@ -237,6 +238,9 @@ def methods(model_config) -> dict:
     return {
         "ours": evaluate.learned_method(model, params),
         "ours_bf16": evaluate.learned_method(model.clone(feature_dtype="bfloat16"), params),
+        # As evaluate runs it: with the tuned EKF's position gains as its ceiling.
+        "ours_ceiling": evaluate.learned_method(model, params,
+                                                gain_ceiling=ekf.tuned_initial_params()),
         "ekf_paper": ekf.paper_method(),
         "ekf_tuned": ekf.tuned_method(ekf.tuned_initial_params()),
         "agrobot": agrobot.method(agrobot.init_params(jax.random.key(0))),

@@ -76,21 +76,38 @@ METHOD_LABELS = {
     "ours_5hz": "Ours @ 5 Hz",
     "ours_2.5hz": "Ours @ 2.5 Hz",
     "ours_1hz": "Ours @ 1 Hz",
+    "ours_free": "Ours @ 5 Hz, no EKF ceiling",
 }
 # Update-rate ablation: GNSS decimation factor of each learned-filter row (5 Hz data).
 RATE_FACTORS = {"ours_5hz": 1, "ours_2.5hz": 2, "ours_1hz": 5}
 TRIP_METHODS = ("gnss", "ekf_tuned", "ours_5hz")
 
 
-def learned_method(model, params, unaided_s: float = 0.0) -> Method:
+def learned_method(model, params, unaided_s: float = 0.0,
+                   gain_ceiling: ekf.EkfParams | None = None) -> Method:
     """The learned filter behind the baselines' interface; ``unaided_s``: how long its
-    initial state has been dead-reckoned (0: the truth, see :func:`jaxfuse.filter.init_carry`)."""
+    initial state has been dead-reckoned (0: the truth, see :func:`jaxfuse.filter.init_carry`);
+    ``gain_ceiling``: the tuned EKF whose position gains, run from the same start, cap the
+    learned filter's (:func:`jaxfuse.filter.run`), or None for FusionNet's gain alone."""
+
+    def run(p, carry, cycles):
+        ceiling = None if gain_ceiling is None else ekf.position_gains(
+            gain_ceiling, carry.state, cycles)
+        return jf.run(model, p, carry, cycles, gain_ceiling=ceiling)
+
     return Method(
         name="ours",
         params=params,
         init_carry=lambda p, state: jf.init_carry(model, state, unaided_s=unaided_s),
-        run=lambda p, carry, cycles: jf.run(model, p, carry, cycles),
+        run=run,
     )
+
+
+def learned_methods(model, params, tuned_ekf: Method, unaided_s: float = 0.0):
+    """(the learned filter capped by the tuned EKF ``tuned_ekf``'s position gains, the
+    same without the cap): the rows ``ours_*`` and ``ours_free``."""
+    return (learned_method(model, params, unaided_s, tuned_ekf.params),
+            learned_method(model, params, unaided_s))
 
 
 def baseline_methods(ekf_params_path: Path, agrobot_dir: Path):
@@ -104,12 +121,15 @@ def baseline_methods(ekf_params_path: Path, agrobot_dir: Path):
     }
 
 
-def run_all(methods: dict[str, Method], learned: Method, drive: schema.Drive):
-    """Every method on ``drive``: ``{key: (Estimates, the drive it ran on, method)}``."""
+def run_all(methods: dict[str, Method], learned: tuple[Method, Method], drive: schema.Drive):
+    """Every method on ``drive``: ``{key: (Estimates, the drive it ran on, method)}``;
+    ``learned``: :func:`learned_methods`' pair."""
     results = {key: (run_method(m, drive), drive, m) for key, m in methods.items()}
+    capped, free = learned
     for key, factor in RATE_FACTORS.items():
         decimated = schema.decimate_gnss(drive, factor)
-        results[key] = (run_method(learned, decimated), decimated, learned)
+        results[key] = (run_method(capped, decimated), decimated, capped)
+    results["ours_free"] = (run_method(free, drive), drive, free)
     return results
 
 
@@ -214,7 +234,7 @@ def evaluate(model, params, ekf_params_path: Path, agrobot_dir: Path,
              datasets_: dict[str, schema.Drive]):
     """Run every method on each named drive; returns (metrics, raw results)."""
     methods = baseline_methods(ekf_params_path, agrobot_dir)
-    learned = learned_method(model, params)
+    learned = learned_methods(model, params, methods["ekf_tuned"])
     all_metrics, all_results = {}, {}
     for name, drive in datasets_.items():
         results = run_all(methods, learned, drive)
@@ -333,7 +353,8 @@ def estimate_without_truth(config, model, params, drive: schema.Drive, t_initial
     methods = {key: m._replace(params=m.params._replace(log_initial_std=log_std))
                if key.startswith("ekf") else m
                for key, m in baseline_methods(ekf_params_path, agrobot_dir).items()}
-    learned = learned_method(model, params, config.augment.perturbed_start_age_s)
+    learned = learned_methods(model, params, methods["ekf_tuned"],
+                              config.augment.perturbed_start_age_s)
     results = run_all(methods, learned, jax.tree.map(lambda a: np.asarray(a)[None], drive))
     out_dir.mkdir(parents=True, exist_ok=True)
     columns, header = [epoch_times], ["t"]

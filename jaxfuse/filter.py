@@ -209,6 +209,8 @@ RECOVERY_S = 5.0
 RECOVERY_POSITION = (20.0, 5.0)
 RECOVERY_HEADING = (0.3, 0.1)
 _REFUSED_GAIN = 0.5  # a gain below this applies less than half of the innovation
+# A ceiling this small still leaves the logit finite (logit(1e-6) = -13.8).
+_MIN_CEILING = 1e-6
 
 
 def _lost(lost_s, offset, previous, gain, measured, cycle_s, limits):
@@ -328,9 +330,11 @@ def _update(
     inputs: CycleInputs,
     features: InputFeatures,
     dropout_rng: chex.PRNGKey | None,
+    gain_ceiling: chex.Array | None = None,
 ) -> tuple[FilterCarry, FilterOutputs]:
     """The recurrent part of one cycle: the R motion steps, the LSTMs and the update.
-    ``features`` are this cycle's (no N axis)."""
+    ``features`` and ``gain_ceiling`` (``[]``, see :func:`run`) are this cycle's (no N
+    axis)."""
     deterministic = dropout_rng is None
     frames, gnss = inputs.frames, inputs.gnss
     u = schema.control_from_frames(frames)
@@ -370,6 +374,10 @@ def _update(
         method="fuse",
         rngs=None if deterministic else {"dropout": dropout_rng},
     )
+    own_gain = jnp.where(observed, jax.nn.sigmoid(o), 0.0)
+    if gain_ceiling is not None:
+        ceiling = jnp.clip(gain_ceiling, _MIN_CEILING, 1.0 - _MIN_CEILING)
+        o = o.at[:2].min(jnp.log(ceiling) - jnp.log1p(-ceiling))
     x_upd = physics.gated_update(x_pred, o, r)  # r = 0 where nothing was measured
     w = jax.nn.sigmoid(o)
     reset_xy, lost_xy, offset_xy = _lost(
@@ -398,7 +406,11 @@ def _update(
         lost_s=jnp.stack([lost_xy, lost_psi]),
         lost_offset=jnp.concatenate([jnp.where(reset_xy, 0.0, offset_xy),
                                      jnp.where(reset_psi, 0.0, offset_psi)]),
-        unaided_s=unaided_clock(unaided_s, gain[:2]),
+        # FusionNet's own gains drive its clock, not the ceiling's: capped, a clock that
+        # read every small gain as dead reckoning would grow as after an outage, and the
+        # speed and heading gains would follow it there (city drives' heading RMSE 0.018
+        # rad against 0.009).
+        unaided_s=unaided_clock(unaided_s, jnp.where(reset[:2], 1.0, own_gain[:2])),
         # Without a gradient, like the clock: 20 s training windows cannot teach the
         # gains to serve an estimate that settles over a minute.
         yaw_rate_bias=physics.yaw_rate_bias_update(
@@ -426,6 +438,7 @@ def _run_block(
     cycles: schema.Cycles,
     dropout_rng: chex.PRNGKey | None,
     motion: MotionOutputs | None,
+    gain_ceiling: chex.Array | None = None,
 ) -> tuple[FilterCarry, FilterOutputs]:
     """The input features of these cycles at once, then the scan of the recurrence."""
     num_cycles = cycles.frames.dt.shape[0]
@@ -441,10 +454,10 @@ def _run_block(
         keys = jax.random.split(jax.random.fold_in(dropout_rng, 2), num_cycles)
 
     def body(carry, xs):
-        inputs, cycle_features, key = xs
-        return _update(model, params, carry, inputs, cycle_features, key)
+        inputs, cycle_features, key, ceiling = xs
+        return _update(model, params, carry, inputs, cycle_features, key, ceiling)
 
-    xs = (CycleInputs(cycles.frames, cycles.gnss), features, keys)
+    xs = (CycleInputs(cycles.frames, cycles.gnss), features, keys, gain_ceiling)
     if num_cycles == 1:  # the streaming step: no loop
         carry, outputs = body(carry, jax.tree.map(lambda a: a[0], xs))
         return carry, jax.tree.map(lambda a: a[None], outputs)
@@ -459,6 +472,7 @@ def run(
     dropout_rng: chex.PRNGKey | None = None,
     block_cycles: int = BLOCK_CYCLES,
     motion: MotionOutputs | None = None,
+    gain_ceiling: chex.Array | None = None,
 ) -> tuple[FilterCarry, FilterOutputs]:
     """The filter over N cycles of one vehicle, as ``lax.scan``.
 
@@ -476,6 +490,12 @@ def run(
       motion: MotionNet's outputs on ``cycles``' frames (``[N, R, ...]``), where the
         caller computed them already (training runs :func:`motion_outputs` once over a
         whole batch's windows); by default the filter runs MotionNet itself.
+      gain_ceiling: ``[N]`` the most of each position innovation the update may apply
+        (not in the paper): FusionNet's x and y logits are held at or below its logit.
+        The tuned EKF's (:func:`jaxfuse.baselines.ekf.position_gains`, from the same
+        start), so that the learned gain may refuse what the EKF takes but not take a fix
+        harder than the EKF's covariance says it is worth (README, "Where this
+        reimplementation departs"). None: FusionNet's gain alone.
 
     Returns:
       (the final carry, :class:`FilterOutputs` with a leading ``[N]`` axis).
@@ -494,27 +514,32 @@ def run(
             if got != shape:
                 raise ValueError(f"motion.{name}: expected shape {list(shape)} (MotionNet on "
                                  f"the cycles' frames), got {list(got)}")
+    if gain_ceiling is not None and np.shape(gain_ceiling) != (num_cycles,):
+        raise ValueError(f"gain_ceiling: expected shape [{num_cycles}] (one gain per cycle), "
+                         f"got {list(np.shape(gain_ceiling))}")
     if num_cycles <= block_cycles:
-        return _run_block(model, params, carry, cycles, dropout_rng, motion)
+        return _run_block(model, params, carry, cycles, dropout_rng, motion, gain_ceiling)
     num_blocks, remainder = divmod(num_cycles, block_cycles)
     split = num_blocks * block_cycles
     blocks = jax.tree.map(
-        lambda a: a[:split].reshape(num_blocks, block_cycles, *a.shape[1:]), (cycles, motion)
-    )
+        lambda a: a[:split].reshape(num_blocks, block_cycles, *a.shape[1:]),
+        (cycles, motion, gain_ceiling))
     keys = None
     if dropout_rng is not None:
         keys = jax.random.split(jax.random.fold_in(dropout_rng, 3), num_blocks + 1)
 
     def block(carry, xs):
-        (cycles_of_block, motion_of_block), key = xs
-        return _run_block(model, params, carry, cycles_of_block, key, motion_of_block)
+        (cycles_of_block, motion_of_block, ceiling_of_block), key = xs
+        return _run_block(model, params, carry, cycles_of_block, key, motion_of_block,
+                          ceiling_of_block)
 
     carry, outputs = jax.lax.scan(block, carry, (blocks, None if keys is None else keys[:-1]))
     outputs = jax.tree.map(lambda a: a.reshape(split, *a.shape[2:]), outputs)
     if remainder:
-        rest, rest_motion = jax.tree.map(lambda a: a[split:], (cycles, motion))
+        rest, rest_motion, rest_ceiling = jax.tree.map(lambda a: a[split:],
+                                                       (cycles, motion, gain_ceiling))
         carry, last = _run_block(model, params, carry, rest, None if keys is None else keys[-1],
-                                 rest_motion)
+                                 rest_motion, rest_ceiling)
         outputs = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), outputs, last)
     return carry, outputs
 

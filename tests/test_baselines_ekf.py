@@ -173,11 +173,11 @@ def test_gate_rejects_an_outlier_and_keeps_good_components():
         solution_type=jnp.array(int(schema.SolutionType.SINGLE)), available=jnp.array(True),
         latency=jnp.array(0.0),
     )
-    x, _, accepted, _, _ = ekf.update(params, x_pred, cov, gnss)
+    x, _, accepted, _, _, _ = ekf.update(params, x_pred, cov, gnss)
     np.testing.assert_array_equal(accepted, [True, False, True, True])
     assert abs(float(x[1]) - 20.0) < 1e-3  # uncorrelated prior: y untouched
     assert 10.0 < float(x[0]) < 10.3
-    x_open, _, accepted_open, _, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
+    x_open, _, accepted_open, _, _, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
     assert accepted_open.all() and float(x_open[1]) > 30.0
 
 
@@ -288,16 +288,16 @@ def test_geometry_gate_rejects_fixes_flagged_as_not_measured(dop, sats):
     cov = jnp.diag(jnp.array([0.25, 0.25, 0.01, 1e-4]))
     gnss = _epoch([10.3, 20.2, 5.05, 0.1], dop, sats, std=0.01)  # "RTK fixed, 1 cm"
     tuned = ekf.tuned_initial_params()
-    x, cov_after, accepted, rejected, _ = ekf.update(tuned, x_pred, cov, gnss,
+    x, cov_after, accepted, rejected, _, _ = ekf.update(tuned, x_pred, cov, gnss,
                                                   rejected=jnp.full(4, 100.0))
     assert not accepted.any()
     np.testing.assert_allclose(x, x_pred, atol=1e-6)
     np.testing.assert_array_equal(rejected, 100.0)  # neither counted nor a reset
     np.testing.assert_allclose(cov_after, cov, atol=1e-7)
-    x_paper, _, accepted_paper, _, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
+    x_paper, _, accepted_paper, _, _, _ = ekf.update(ekf.paper_params(), x_pred, cov, gnss)
     assert accepted_paper.all() and float(x_paper[0]) > 10.2
     # Unreported flags (NaN) do not count against a fix.
-    _, _, accepted_nan, _, _ = ekf.update(tuned, x_pred, cov, _epoch([10.3, 20.2, 5.05, 0.1],
+    _, _, accepted_nan, _, _, _ = ekf.update(tuned, x_pred, cov, _epoch([10.3, 20.2, 5.05, 0.1],
                                                                   np.nan, np.nan))
     assert accepted_nan.all()
 
@@ -364,7 +364,7 @@ def test_reset_does_not_take_a_speed_that_disagrees_with_the_chassis():
     x_pred = jnp.array([0.0, 0.0, 5.0, 0.1])
     cov = jnp.diag(jnp.array([0.01, 0.01, 0.001, 1e-5]))
     gnss = _epoch([30.0, 0.0, 14.0, 0.1], 1.0)
-    x, _, accepted, _, _ = ekf.update(params, x_pred, cov, gnss, rejected=jnp.full(4, 30.0),
+    x, _, accepted, _, _, _ = ekf.update(params, x_pred, cov, gnss, rejected=jnp.full(4, 30.0),
                                    speed_reference=jnp.array(5.2))
     np.testing.assert_array_equal(accepted, [True, True, False, True])  # x: a reset
     assert float(x[0]) > 29.0 and abs(float(x[2]) - 5.0) < 0.3
@@ -661,3 +661,51 @@ def test_a_course_pointing_backwards_while_reversing_is_turned_with_the_chassis_
         x, *_ = ekf.update(params, x_pred, cov, gnss, speed_reference=jnp.asarray(-2.0))
         headings[switch] = float(physics.wrap_angle(x[3] - 0.3))
     assert abs(headings[1.0]) < 1e-3 and abs(headings[0.0]) > 0.5
+
+
+def test_position_share_is_the_gains_weight_on_the_position_fix():
+    """r' K_pp r / r' r: with an uncorrelated prior of variance p and a fix of variance s
+    it is p / (p + s) whatever the other components measured."""
+    p, s = 4.0, 1.0
+    gain = jnp.diag(jnp.array([p / (p + s)] * 2 + [0.9, 0.9])).at[0, 3].set(5.0)
+    share = ekf.position_share(gain, jnp.array([1.0, -2.0, 0.3, 0.1]), jnp.ones(4))
+    np.testing.assert_allclose(share, p / (p + s), rtol=1e-6)
+    assert float(ekf.position_share(gain, jnp.array([1.0, -2.0, 0.3, 0.1]),
+                                    jnp.array([1.0, 0.0, 1.0, 1.0]))) == 0.0
+    # A full update: the share from the returned gain equals the one computed by hand.
+    params = ekf.tuned_initial_params()
+    cov = jnp.array([[4.0, 1.0, 0, 0.01], [1.0, 3.0, 0, 0.02], [0, 0, 0.04, 0],
+                     [0.01, 0.02, 0, 0.01]])
+    gnss = schema.GnssEpochs(
+        z=jnp.array([11.0, 19.0, 5.1, 0.12]), std=jnp.array([1.0, 1.0, 0.1, 0.02]),
+        num_satellites=jnp.array(12.0), dop=jnp.array(1.0),
+        solution_type=jnp.array(int(schema.SolutionType.SINGLE)), available=jnp.array(True),
+        latency=jnp.array(0.0))
+    x_pred = jnp.array([10.0, 20.0, 5.0, 0.1])
+    *_, share = ekf.update(params, x_pred, cov, gnss)
+    variance = np.asarray(ekf.measurement_variance(params, gnss), np.float64)
+    k = np.asarray(cov, np.float64) @ np.linalg.inv(np.asarray(cov, np.float64)
+                                                   + np.diag(variance))
+    r = np.array([1.0, -1.0])
+    expected = r @ k[:2, :2] @ r / (r @ r)
+    assert 0.5 < expected < 1.0
+    np.testing.assert_allclose(share, expected, rtol=1e-4)
+
+
+def test_position_gain_is_the_weight_given_each_accepted_fix(jitted_run):
+    drive = synthetic_drive(30, seed=6)
+    drive = drive._replace(gnss=drive.gnss._replace(latency=np.zeros(30, np.float32)))
+    params = ekf.tuned_initial_params()
+    cycles = _cycles(drive)
+    _, out = jitted_run(params, ekf.init_carry(params, drive.initial_state), cycles)
+    gain = np.asarray(out.position_gain)
+    accepted = np.asarray(out.accepted[:, 0] & out.accepted[:, 1])
+    assert accepted.sum() > 10 and np.all(gain[~accepted] == 0.0)
+    assert 0.0 < gain[accepted].min() and gain.max() < 1.0
+    np.testing.assert_allclose(
+        ekf.position_gains(params, jnp.asarray(drive.initial_state), cycles), gain, atol=1e-6)
+    # A start said to be 5 m off takes the first fixes harder.
+    vague = params._replace(log_initial_std=jnp.log(jnp.array([5.0, 5.0, 0.3, 0.03])))
+    uncertain = ekf.position_gains(vague, jnp.asarray(drive.initial_state), cycles)
+    first = np.flatnonzero(accepted)[0]
+    assert float(uncertain[first]) > gain[first] + 0.1

@@ -33,7 +33,8 @@ def test_table_places_each_method_in_paper_order_with_a_dash_for_no_heading():
     }
     table = evaluate.format_report({"test": per_set, "trip": per_set})
     rows = [line for line in table.splitlines() if line.startswith("| ")]
-    assert [r.split(" | ")[0][2:] for r in rows[1:8]] == list(evaluate.METHOD_LABELS.values())
+    labels = list(evaluate.METHOD_LABELS.values())
+    assert [r.split(" | ")[0][2:] for r in rows[1 : 1 + len(labels)]] == labels
     agrobot = next(r for r in rows if r.startswith("| Agrobot"))
     assert agrobot.count("—") == 2  # heading on both sets
 

@@ -467,3 +467,44 @@ def test_the_unaided_clock_stands_while_the_car_does(model, params, drive, jitte
     carry = jf.init_carry(model, drive.initial_state, unaided_s=3.0)
     final, _ = jitted_run(params, carry, schema.drive_cycles(stopped_then_moving))
     np.testing.assert_allclose(final.unaided_s, 3.0 + 0.01 * 100, rtol=1e-5)
+
+
+@pytest.mark.parametrize("jit", [True, False], ids=["jit", "eager"])
+def test_a_gain_ceiling_caps_the_position_gains_alone(model, params, drive, jit):
+    cycles = schema.drive_cycles(drive)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    run = jax.jit(jf.run, static_argnums=0) if jit else jf.run
+    n = cycles.frames.dt.shape[0]
+    _, free = run(model, params, carry, cycles)
+    _, open_ceiling = run(model, params, carry, cycles, gain_ceiling=jnp.ones(n))
+    np.testing.assert_allclose(open_ceiling.updated, free.updated, atol=1e-5)
+    ceiling = jnp.linspace(0.0, 0.05, n)
+    _, capped = run(model, params, carry, cycles, gain_ceiling=ceiling)
+    free_gain, gain = np.asarray(free.gain), np.asarray(capped.gain)
+    assert (free_gain[:, :2] > np.asarray(ceiling)[:, None] + 0.01).any()  # it binds
+    assert np.all(gain[:, :2] <= np.maximum(np.asarray(ceiling), 1e-6)[:, None] + 1e-6)
+    # The first cycle starts from the same state: speed and heading gains are FusionNet's.
+    np.testing.assert_allclose(gain[0, 2:], free_gain[0, 2:], atol=1e-6)
+    # FusionNet's clock runs on its own gains, as trained, not on the capped ones.
+    upto = int(np.argmax(np.asarray(drive.gnss.available))) + 1  # to the first fix
+    first = jax.tree.map(lambda a: a[:upto], cycles)
+    free_carry, _ = jf.run(model, params, carry, first)
+    capped_carry, _ = jf.run(model, params, carry, first, gain_ceiling=jnp.zeros(upto))
+    assert not np.allclose(capped_carry.state, free_carry.state)
+    np.testing.assert_allclose(capped_carry.unaided_s, free_carry.unaided_s, rtol=1e-6)
+    with pytest.raises(ValueError, match=rf"gain_ceiling: expected shape \[{n}\]"):
+        jf.run(model, params, carry, cycles, gain_ceiling=jnp.ones(n + 1))
+
+
+def test_gradients_pass_through_a_capped_filter(model, params, drive):
+    cycles = schema.drive_cycles(drive)
+    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
+    ceiling = jnp.full(cycles.frames.dt.shape[0], 0.1)
+
+    def loss(params):
+        _, out = jf.run(model, params, carry, cycles, gain_ceiling=ceiling)
+        return jnp.sum((out.updated[:, :2] - drive.truth[19::20, :2]) ** 2)
+
+    grads = jax.tree.leaves(jax.grad(loss)(params))
+    assert all(np.isfinite(g).all() for g in grads)
+    assert any(np.abs(g).max() > 0 for g in grads)

@@ -201,12 +201,15 @@ class EkfOutputs(NamedTuple):
       updated: ``[4]`` state after the update.
       covariance: ``[4, 4]`` covariance after the update.
       accepted: ``[4]`` bool, components that updated the state (observed and in gate).
+      position_gain: ``[]`` the weight the update gave the position fix
+        (:func:`position_share`; 0 where the position was not accepted).
     """
 
     predicted: chex.Array
     updated: chex.Array
     covariance: chex.Array
     accepted: chex.Array
+    position_gain: chex.Array
 
 
 def _log_rows(values) -> chex.Array:
@@ -301,6 +304,12 @@ def masked_update(
     Returns:
       (posterior mean ``[n]``, posterior covariance ``[n, n]``).
     """
+    x, cov, _ = _kalman_update(x_pred, cov, residual, variance, mask)
+    return x, cov
+
+
+def _kalman_update(x_pred, cov, residual, variance, mask):
+    """:func:`masked_update`'s (mean, covariance) and its gain K ``[n, n]``."""
     eye = jnp.eye(x_pred.shape[-1], dtype=cov.dtype)
     h = eye * mask
     r = jnp.diag(mask * variance + (1.0 - mask))
@@ -309,7 +318,23 @@ def masked_update(
     x = x_pred + gain @ (mask * residual)
     i_kh = eye - gain @ h
     cov = symmetrize(i_kh @ cov @ i_kh.T + gain @ r @ gain.T)
-    return x, cov
+    return x, cov, gain
+
+
+# r' r is floored at this (m) squared: the share of a vanishing innovation is undefined,
+# and applies nothing.
+_TINY_INNOVATION_M = 0.01
+
+
+def position_share(gain: chex.Array, residual: chex.Array, mask: chex.Array) -> chex.Array:
+    """``[]`` the share of the position innovation ``residual[:2]`` that the position
+    block of the Kalman gain ``gain`` ``[4, 4]`` applies along it, r' K_pp r / r' r, in
+    [0, 1]; 0 unless ``mask`` ``[4]`` holds both position components. The other
+    components' innovations move the position too, through the covariance; this is the
+    weight the update gives the position fix itself."""
+    r = residual[:2]
+    share = r @ gain[:2, :2] @ r / jnp.maximum(r @ r, _TINY_INNOVATION_M**2)
+    return jnp.where((mask[0] > 0) & (mask[1] > 0), jnp.clip(share, 0.0, 1.0), 0.0)
 
 
 def std_reported(gnss: schema.GnssEpochs) -> chex.Array:
@@ -468,7 +493,8 @@ def update(
 
     Returns:
       (posterior state ``[4]``, posterior covariance ``[4, 4]``, accepted ``[4]`` bool,
-      the updated rejection counts ``[4]``, the updated :class:`AdaptiveNoise`).
+      the updated rejection counts ``[4]``, the updated :class:`AdaptiveNoise`, the weight
+      given the position fix ``[]``: :func:`position_share`).
     """
     x_measured = x_pred if x_measured is None else x_measured
     rejected = jnp.zeros(4) if rejected is None else rejected
@@ -517,8 +543,10 @@ def update(
         variance = variance.at[2].set(
             jnp.where(stand_in, jnp.exp(2.0 * params.log_chassis_speed_std), variance[2]))
         mask = mask.at[2].set(mask[2] | stand_in)
-    x, cov = masked_update(x_pred, cov, residual, variance, mask.astype(cov.dtype))
-    return physics.wrap_heading(x), cov, accepted, rejected, noise
+    mask = mask.astype(cov.dtype)
+    x, cov, gain = _kalman_update(x_pred, cov, residual, variance, mask)
+    return (physics.wrap_heading(x), cov, accepted, rejected, noise,
+            position_share(gain, residual, mask))
 
 
 def cycle(
@@ -549,7 +577,7 @@ def cycle(
     at_fix = schema.state_at_fix(carry.state, predicted, inputs.frames.dt, inputs.gnss.latency)
     x_measured = jnp.where(params.compensate_latency > 0.5, at_fix, predicted[-1])
     speed_reference = inputs.frames.chassis[-1, schema.CHASSIS_SPEED] * carry.speed_scale
-    x, cov, accepted, rejected, noise = update(
+    x, cov, accepted, rejected, noise, position_gain = update(
         params, predicted[-1], cov, inputs.gnss, gate_softness, x_measured, carry.rejected,
         speed_reference, carry.noise,
     )
@@ -565,7 +593,7 @@ def cycle(
     on = params.speed_scale > 0.5
     scale, evidence = jnp.where(on, scale, 1.0), jnp.where(on, evidence, 0.0)
     return (EkfCarry(x, cov, rejected, noise, bias, scale, evidence),
-            EkfOutputs(predicted, x, cov, accepted))
+            EkfOutputs(predicted, x, cov, accepted, position_gain))
 
 
 def run(
@@ -588,6 +616,15 @@ def run(
     chex.assert_rank(cycles.frames.dt, 2)
     return jax.lax.scan(functools.partial(cycle, params, gate_softness=gate_softness), carry,
                         cycles)
+
+
+def position_gains(params: EkfParams, initial_state: chex.Array,
+                   cycles: schema.Cycles) -> chex.Array:
+    """``[N]`` :attr:`EkfOutputs.position_gain` of the EKF over one vehicle's cycles from
+    ``initial_state`` ``[4]`` (:func:`init_carry`), without a gradient: the learned
+    filter's gain ceiling (:func:`jaxfuse.filter.run`'s ``gain_ceiling``)."""
+    _, out = run(params, init_carry(params, initial_state), cycles)
+    return jax.lax.stop_gradient(out.position_gain)
 
 
 FORMAT = "jaxfuse.ekf_params/6"
