@@ -550,8 +550,11 @@ def cycle(
     carry: FilterCarry,
     inputs: CycleInputs,
     dropout_rng: chex.PRNGKey | None = None,
+    gain_ceiling: chex.Array | None = None,
 ) -> tuple[FilterCarry, FilterOutputs]:
-    """One filter cycle for one vehicle (:func:`run` over a single cycle).
+    """One filter cycle for one vehicle (:func:`run` over a single cycle; ``gain_ceiling``
+    ``[]``: this cycle's, e.g. :attr:`jaxfuse.baselines.ekf.EkfOutputs.position_gain` of
+    the tuned EKF's :func:`jaxfuse.baselines.ekf.cycle` on the same inputs).
 
     Args:
       model: the networks (static).
@@ -564,7 +567,8 @@ def cycle(
       (the next carry, :class:`FilterOutputs` of this cycle).
     """
     cycles = schema.Cycles(*jax.tree.map(lambda a: a[None], tuple(inputs)))
-    carry, outputs = run(model, params, carry, cycles, dropout_rng)
+    ceiling = None if gain_ceiling is None else jnp.reshape(gain_ceiling, (1,))
+    carry, outputs = run(model, params, carry, cycles, dropout_rng, gain_ceiling=ceiling)
     return carry, jax.tree.map(lambda a: a[0], outputs)
 
 
@@ -575,8 +579,8 @@ _run_jit = jax.jit(run, static_argnums=0)
 
 
 def make_step(model: FusionModel, validate: bool = True):
-    """A jitted ``step(params, carry, cycle_inputs) -> (carry, outputs)`` for online use:
-    one call per cycle as the data arrives (batch 1, evaluation mode).
+    """A jitted ``step(params, carry, cycle_inputs, gain_ceiling=None) -> (carry, outputs)``
+    for online use: one call per cycle as the data arrives (batch 1, evaluation mode).
 
     With ``validate``, each call first checks its inputs on the host
     (:func:`jaxfuse.schema.validate_inputs`: a clear error for bad frames, a warning and a
@@ -587,20 +591,23 @@ def make_step(model: FusionModel, validate: bool = True):
     if not validate:
         return functools.partial(_cycle_jit, model)
 
-    def checked_step(params, carry, inputs: CycleInputs):
-        return _cycle_jit(model, params, carry, CycleInputs(*schema.validate_inputs(*inputs)))
+    def checked_step(params, carry, inputs: CycleInputs, gain_ceiling=None):
+        return _cycle_jit(model, params, carry, CycleInputs(*schema.validate_inputs(*inputs)),
+                          gain_ceiling=gain_ceiling)
 
     return checked_step
 
 
 def make_run(model: FusionModel, validate: bool = True):
-    """A jitted ``run(params, carry, cycles) -> (carry, outputs)`` (evaluation mode); with
-    ``validate``, cycles are checked on the host first (see :func:`make_step`)."""
+    """A jitted ``run(params, carry, cycles, gain_ceiling=None) -> (carry, outputs)``
+    (evaluation mode); with ``validate``, cycles are checked on the host first (see
+    :func:`make_step`)."""
     if not validate:
         return functools.partial(_run_jit, model)
 
-    def checked_run(params, carry, cycles: schema.Cycles):
-        return _run_jit(model, params, carry, schema.validate_cycles(cycles))
+    def checked_run(params, carry, cycles: schema.Cycles, gain_ceiling=None):
+        return _run_jit(model, params, carry, schema.validate_cycles(cycles),
+                        gain_ceiling=gain_ceiling)
 
     return checked_run
 

@@ -485,6 +485,12 @@ def test_a_gain_ceiling_caps_the_position_gains_alone(model, params, drive, jit)
     assert np.all(gain[:, :2] <= np.maximum(np.asarray(ceiling), 1e-6)[:, None] + 1e-6)
     # The first cycle starts from the same state: speed and heading gains are FusionNet's.
     np.testing.assert_allclose(gain[0, 2:], free_gain[0, 2:], atol=1e-6)
+    # Online, one cycle and its ceiling at a time: the same.
+    step, streamed = jf.make_step(model), carry
+    for k in range(n):
+        streamed, out = step(params, streamed, jf.CycleInputs(
+            *jax.tree.map(lambda a, k=k: a[k], (cycles.frames, cycles.gnss))), ceiling[k])
+        np.testing.assert_allclose(out.updated, capped.updated[k], atol=1e-4)
     # FusionNet's clock runs on its own gains, as trained, not on the capped ones.
     upto = int(np.argmax(np.asarray(drive.gnss.available))) + 1  # to the first fix
     first = jax.tree.map(lambda a: a[:upto], cycles)
