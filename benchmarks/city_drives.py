@@ -19,9 +19,10 @@ course or std (the same drives otherwise).
 
 Each drive is read as ``python -m jaxfuse.evaluate --drive`` reads it (at the model's R).
 Whole-drive RMSE against the truth, every 100 Hz step, of the learned filter
-(``--checkpoint``, default the shipped model) and the tuned EKF (``--ekf_params``, default
-the main job's), overall and while stopped, and the position's in the canyon stretches
-and in open sky apart.
+(``--checkpoint``, default the shipped model) capped by the tuned EKF's weight on each fix
+as evaluation runs it (``ours``), the same uncapped (``ours_free``) and the tuned EKF
+(``--ekf_params``, default the main job's), overall and while stopped, and the position's
+in the canyon stretches and in open sky apart.
 """
 
 from __future__ import annotations

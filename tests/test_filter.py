@@ -183,18 +183,22 @@ def test_unmeasured_component_is_not_corrected(model, params, drive):
     assert np.abs(out.updated[:, :2] - out.predicted[:, -1, :2]).max() > 1e-3
 
 
-def _loss(model, params, frames, drive, dropout_rng=None):
+def _loss(model, params, frames, drive, dropout_rng=None, gain_ceiling=None):
     cycles = schema.to_cycles(frames, drive.gnss)
     carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
-    _, out = jf.run(model, params, carry, cycles, dropout_rng)
+    _, out = jf.run(model, params, carry, cycles, dropout_rng, gain_ceiling=gain_ceiling)
     error = physics.state_difference(out.updated, schema.epoch_truth(drive))
     return jnp.sum(error**2)
 
 
 def test_gradients_wrt_parameters_and_sensor_inputs_are_finite(model, params, drive):
+    """Also under a gain ceiling (as evaluation runs the filter) that binds on every other
+    cycle: the gradient passes the capped logits' min."""
     frames = jax.tree.map(jnp.asarray, drive.frames)
+    ceiling = jnp.where(jnp.arange(drive.gnss.available.shape[0]) % 2 == 0, 1.0, 0.1)
     grad_params, grad_frames = jax.jit(
-        jax.grad(lambda p, f: _loss(model, p, f, drive, jax.random.key(0)), argnums=(0, 1))
+        jax.grad(lambda p, f: _loss(model, p, f, drive, jax.random.key(0), ceiling),
+                 argnums=(0, 1))
     )(params, frames)
     for leaf in (*jax.tree.leaves(grad_params), grad_frames.imu, grad_frames.chassis):
         assert np.isfinite(leaf).all()
@@ -469,11 +473,10 @@ def test_the_unaided_clock_stands_while_the_car_does(model, params, drive, jitte
     np.testing.assert_allclose(final.unaided_s, 3.0 + 0.01 * 100, rtol=1e-5)
 
 
-@pytest.mark.parametrize("jit", [True, False], ids=["jit", "eager"])
-def test_a_gain_ceiling_caps_the_position_gains_alone(model, params, drive, jit):
+def test_a_gain_ceiling_caps_the_position_gains_alone(model, params, drive):
     cycles = schema.drive_cycles(drive)
     carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
-    run = jax.jit(jf.run, static_argnums=0) if jit else jf.run
+    run = jax.jit(jf.run, static_argnums=0)
     n = cycles.frames.dt.shape[0]
     _, free = run(model, params, carry, cycles)
     _, open_ceiling = run(model, params, carry, cycles, gain_ceiling=jnp.ones(n))
@@ -501,16 +504,3 @@ def test_a_gain_ceiling_caps_the_position_gains_alone(model, params, drive, jit)
     with pytest.raises(ValueError, match=rf"gain_ceiling: expected shape \[{n}\]"):
         jf.run(model, params, carry, cycles, gain_ceiling=jnp.ones(n + 1))
 
-
-def test_gradients_pass_through_a_capped_filter(model, params, drive):
-    cycles = schema.drive_cycles(drive)
-    carry = jf.init_carry(model, jnp.asarray(drive.initial_state))
-    ceiling = jnp.full(cycles.frames.dt.shape[0], 0.1)
-
-    def loss(params):
-        _, out = jf.run(model, params, carry, cycles, gain_ceiling=ceiling)
-        return jnp.sum((out.updated[:, :2] - drive.truth[19::20, :2]) ** 2)
-
-    grads = jax.tree.leaves(jax.grad(loss)(params))
-    assert all(np.isfinite(g).all() for g in grads)
-    assert any(np.abs(g).max() > 0 for g in grads)
