@@ -26,6 +26,9 @@ and the JSON's ``ours_exported_equality`` gives the largest difference between i
 outputs and the in-process scan's. Its rows are timed right after the ``ours`` rows of
 the same R, and the ratios of median times (``ours_exported : ours``, ``torch_ours :
 ours_exported``) are printed and kept in the JSON beside ``torch_ours : ours``.
+``ours_exported_ceiling`` rows do the same for the export capped by the tuned EKF
+(``python -m jaxfuse.export --ekf_params``: the EKF runs in the same program), timed right
+after the ``ours_ceiling`` rows, its equality against them.
 
 ``--latency_core N`` runs the batch-1 jax rows (every method's streaming and scan) with
 every thread of the process on core N and synchronous CPU dispatch, as a deployed
@@ -60,7 +63,8 @@ from jaxfuse import filter as jf
 from jaxfuse.baselines import agrobot, ekf
 
 TORCH_AVAILABLE = common.torch_available()
-METHODS = ("ours", "ours_bf16", "ours_exported", "ours_ceiling", "ekf_paper", "ekf_tuned",
+METHODS = ("ours", "ours_bf16", "ours_exported", "ours_ceiling", "ours_exported_ceiling",
+           "ekf_paper", "ekf_tuned",
            "agrobot")
 
 _METHODS = flags.DEFINE_list("latency_methods", list(METHODS),
@@ -143,11 +147,14 @@ def bench_method(name: str, method, r: int, num_cycles: int, repeats: int, batch
     return rows
 
 
-def bench_exported(model, params, model_config, r: int, num_cycles: int, repeats: int,
-                   folder: Path):
-    """Streaming and scan rows of the learned filter exported (:mod:`jaxfuse.export`) and
-    run by :mod:`jaxfuse.deploy`, and the largest difference from the in-process scan."""
-    export.export(model, params, model_config, folder, r=r, scan_cycles=num_cycles)
+def bench_exported(name: str, model, method, model_config, r: int, num_cycles: int,
+                   repeats: int, folder: Path, ekf_params=None):
+    """Streaming and scan rows ``name`` of the in-process ``method`` (the learned filter
+    of ``model``) exported (:mod:`jaxfuse.export`, capped by the tuned EKF
+    ``ekf_params`` when given) and run by :mod:`jaxfuse.deploy`, and the largest
+    difference from ``method``'s scan."""
+    export.export(model, method.params, model_config, folder, r=r, scan_cycles=num_cycles,
+                  ekf_params=ekf_params)
     exported, load_s = common.timed_once(lambda: deploy.load(folder, validate=False),
                                          wait=lambda _: None)
     cycles = common.synthetic_cycles(num_cycles, r)
@@ -166,14 +173,15 @@ def bench_exported(model, params, model_config, r: int, num_cycles: int, repeats
     step(jnp.array(carry), one_frames, one_gnss)[1].block_until_ready()
     with on_core(_CORE.value):
         per_cycle = common.timed(streaming, repeats) / num_cycles
-    rows = [_row("ours_exported", "streaming", r, 1, per_cycle, load_s)]
+    rows = [_row(name, "streaming", r, 1, per_cycle, load_s)]
     _, out = scan(jnp.array(carry), frames, gnss)
     with on_core(_CORE.value):
         per_cycle = common.timed(lambda: scan(jnp.array(carry), frames, gnss),
                                  repeats) / num_cycles
-    rows.append(_row("ours_exported", "scan", r, 1, per_cycle, load_s))
-    _, reference = jf.make_run(model, validate=False)(
-        params, jf.init_carry(model, jnp.zeros(4)), jax.tree.map(jnp.asarray, cycles))
+    rows.append(_row(name, "scan", r, 1, per_cycle, load_s))
+    _, reference = jax.jit(method.run)(method.params,
+                                       method.init_carry(method.params, jnp.zeros(4)),
+                                       jax.tree.map(jnp.asarray, cycles))
     got = exported.unpack_outputs(out)
     difference = max(float(np.nanmax(np.abs(got[k] - np.asarray(getattr(reference, k)))))
                      for k in ("predicted", "updated", "gain", "validity_logits"))
@@ -231,6 +239,11 @@ def torch_section(model_config, rates, num_cycles: int, repeats: int, threads: i
     return rows, extras
 
 
+CEILING_EKF = ekf.tuned_initial_params()
+# The exported rows, each timed right after the in-process rows of its method.
+EXPORTED = {"ours": "ours_exported", "ours_ceiling": "ours_exported_ceiling"}
+
+
 def methods(model_config) -> dict:
     """Every method behind the baselines' interface; untrained weights (same timing)."""
     model = nets.make_model(model_config)
@@ -239,8 +252,7 @@ def methods(model_config) -> dict:
         "ours": evaluate.learned_method(model, params),
         "ours_bf16": evaluate.learned_method(model.clone(feature_dtype="bfloat16"), params),
         # As evaluate runs it: with the tuned EKF's position gains as its ceiling.
-        "ours_ceiling": evaluate.learned_method(model, params,
-                                                gain_ceiling=ekf.tuned_initial_params()),
+        "ours_ceiling": evaluate.learned_method(model, params, gain_ceiling=CEILING_EKF),
         "ekf_paper": ekf.paper_method(),
         "ekf_tuned": ekf.tuned_method(ekf.tuned_initial_params()),
         "agrobot": agrobot.method(agrobot.init_params(jax.random.key(0))),
@@ -263,8 +275,8 @@ def main(argv):
     env = common.environment() | {"latency_core": _CORE.value}
     exported_dir = tempfile.TemporaryDirectory()
     for name, method in methods(model_config).items():
-        if name not in _METHODS.value and not (name == "ours" and "ours_exported" in
-                                                 _METHODS.value):
+        exported_name = EXPORTED.get(name)
+        if name not in _METHODS.value and exported_name not in _METHODS.value:
             continue
         # Agrobot updates once per 20-frame window by design: R = 20 only.
         for r in rates if name != "agrobot" else (20,):
@@ -273,14 +285,14 @@ def main(argv):
             if name in _METHODS.value:
                 rows += bench_method(name, method, r, num_cycles=100, repeats=repeats,
                                      batches=batches)
-            if name == "ours" and "ours_exported" in _METHODS.value:  # right after ours
-                model = nets.make_model(model_config)
+            if exported_name in _METHODS.value:  # right after its in-process rows
                 exported_rows, difference = bench_exported(
-                    model, method.params, model_config, r, 100, repeats,
-                    Path(exported_dir.name) / f"r{r}")
+                    exported_name, nets.make_model(model_config), method, model_config, r,
+                    100, repeats, Path(exported_dir.name) / f"{exported_name}_r{r}",
+                    CEILING_EKF if name == "ours_ceiling" else None)
                 rows += exported_rows
-                env.setdefault("ours_exported_equality", {})[str(r)] = difference
-                print(f"ours_exported at R = {r}: largest difference from the in-process "
+                env.setdefault(f"{exported_name}_equality", {})[str(r)] = difference
+                print(f"{exported_name} at R = {r}: largest difference from the in-process "
                       f"scan {difference:.3g}")
     exported_dir.cleanup()
     run_torch = TORCH_AVAILABLE and "ours" in _METHODS.value
@@ -293,16 +305,18 @@ def main(argv):
         print("torch is not installed: no torch_ours rows (pip install -e '.[torch]')")
 
     print(json.dumps({k: v for k, v in env.items() if k != "torch_equality"}))  # shown above
-    print(f"{'method':<14} {'mode':<10} {'R':>4} {'batch':>6} {'median ms':>10} {'p90 ms':>9} "
+    print(f"{'method':<21} {'mode':<10} {'R':>4} {'batch':>6} {'median ms':>10} {'p90 ms':>9} "
           f"{'compile s':>10} {'veh-cycles/s':>13}")
     for row in rows:
-        print(f"{row['method']:<14} {row['mode']:<10} {row['R']:>4} {row['batch']:>6} "
+        print(f"{row['method']:<21} {row['mode']:<10} {row['R']:>4} {row['batch']:>6} "
               f"{row['ms_per_cycle_median']:>10.4f} {row['ms_per_cycle_p90']:>9.4f} "
               f"{row['compile_s']:>10.2f} {row.get('vehicle_cycles_per_s', float('nan')):>13.0f}")
     median = {(r["method"], r["mode"], r["R"]): r["ms_per_cycle_median"]
               for r in rows if r["batch"] == 1}
     for other, base in (("torch_ours", "ours"), ("ours_exported", "ours"),
-                        ("torch_ours", "ours_exported")):
+                        ("torch_ours", "ours_exported"),
+                        ("ours_exported_ceiling", "ours_ceiling"),
+                        ("ours_exported_ceiling", "ours_exported")):
         if (base, "streaming", rates[0]) not in median or \
                 (other, "streaming", rates[0]) not in median:
             continue

@@ -98,18 +98,39 @@ class ExportedFilter:
     # ---- packing -------------------------------------------------------------------
     def init_carry(self, initial_state, unaided_s: float = 0.0,
                    yaw_rate_bias: float = 0.0, bias_age_s: float = 0.0,
-                   speed_scale: float = 1.0, scale_evidence_s: float = 0.0) -> jax.Array:
+                   speed_scale: float = 1.0, scale_evidence_s: float = 0.0,
+                   ceiling_initial_std=None) -> jax.Array:
         """The carry of a filter starting at ``initial_state`` ``[4]`` (x, y, v, psi),
         dead-reckoned for ``unaided_s`` seconds (0: known exactly; a start from one GNSS
         fix should say a few seconds; see ``jaxfuse.filter.init_carry``), with the gyro
         bias estimate ``yaw_rate_bias`` (rad/s; e.g. the last drive's) learnt for
         ``bias_age_s`` seconds (the last drive's carry's), and the chassis speed's scale
         estimate ``speed_scale`` resting on ``scale_evidence_s`` seconds of GNSS speed
-        (the last drive's carry's; 1 and 0: unknown)."""
+        (the last drive's carry's; 1 and 0: unknown). An export capped by the tuned EKF
+        (``spec["gain_ceiling"]``) starts that EKF at ``initial_state`` too, with its
+        fitted initial std, or ``ceiling_initial_std`` ``[4]`` (m, m, m/s, rad: for a
+        start from a fix, say)."""
         carry = np.zeros(self._carry["shape"], np.float32)
         fields = _fields(self._carry)
         offset, shape = fields["state"]
-        carry[offset: offset + 4] = np.asarray(initial_state, np.float32).reshape(shape)
+        initial_state = np.asarray(initial_state, np.float32).reshape(shape)
+        carry[offset: offset + 4] = initial_state
+        for field in self._carry["fields"]:
+            offset, size = field["offset"], int(np.prod(field["shape"]))
+            if "initial" in field:
+                carry[offset: offset + size] = field["initial"]
+            if field.get("from_initial_state"):
+                carry[offset: offset + size] = initial_state
+        if ceiling_initial_std is not None:
+            if "ceiling.covariance" not in fields:
+                raise ValueError("ceiling_initial_std: this export has no gain ceiling; "
+                                 "expected None, or export with --ekf_params")
+            std = np.asarray(ceiling_initial_std, np.float32)
+            if std.shape != (4,) or not np.all(np.isfinite(std) & (std > 0)):
+                raise ValueError(f"ceiling_initial_std: expected 4 positive stds (m, m, m/s, "
+                                 f"rad), got {std.tolist()}")
+            offset, _ = fields["ceiling.covariance"]
+            carry[offset: offset + 16] = np.diag(std**2).ravel()
         carry[fields["unaided_s"][0]] = unaided_s
         if "yaw_rate_bias" in fields:
             carry[fields["yaw_rate_bias"][0]] = yaw_rate_bias

@@ -30,6 +30,12 @@ an export for R = 20 refuses R = 40 with a message naming the field; export agai
 another rate. ``--export_platforms cpu,cuda`` writes one artifact that runs on either.
 ``--feature_dtype bfloat16`` exports the model with the matmuls that read the inputs alone
 in bfloat16 (``nets.matmul_dtype``; ``filter.json``'s model config says so).
+
+``--ekf_params EKF.json`` exports the filter as evaluation runs it: the tuned EKF runs
+beside it in the same program, and its weight on each position fix caps the learned
+position gain (:func:`jaxfuse.filter.run`'s ``gain_ceiling``). The carry then also holds
+the EKF's (fields ``ceiling.*``, with their starting values in ``filter.json``) and the
+outputs its weight (``gain_ceiling``); without it, the export is FusionNet's gains alone.
 """
 
 from __future__ import annotations
@@ -38,6 +44,7 @@ import hashlib
 import json
 import os
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import chex
 import jax
@@ -49,9 +56,12 @@ from jax import export as jax_export
 
 from jaxfuse import cli, integrity, nets, physics, pretrained, schema
 from jaxfuse import filter as jf
+from jaxfuse.baselines import ekf
 
 FORMAT = "jaxfuse.exported_filter"
-VERSION = 3  # 2: the carry gained yaw_rate_bias; 3: speed_scale and scale_evidence_s
+# 2: the carry gained yaw_rate_bias; 3: speed_scale and scale_evidence_s; 4: the optional
+# gain ceiling (carry fields with starting values, the output gain_ceiling)
+VERSION = 4
 SPEC_FILE = "filter.json"
 FILES = {"step": "step.jaxexport", "scan": "scan.jaxexport"}
 
@@ -60,7 +70,7 @@ _SCAN_CYCLES = flags.DEFINE_integer(
     "export_scan_cycles", 100, "cycles per call of the exported scan (its fixed N)")
 _PLATFORMS = flags.DEFINE_list(
     "export_platforms", ["cpu"], "platforms the artifacts run on (cpu, cuda, rocm, tpu)")
-cli.uses(cli.CHECKPOINT, cli.PRETRAINED, cli.OUT, cli.FEATURE_DTYPE)
+cli.uses(cli.CHECKPOINT, cli.PRETRAINED, cli.OUT, cli.FEATURE_DTYPE, cli.EKF_PARAMS)
 
 # Units of the frame channels, by schema name.
 _IMU_UNITS = {"ax": "m/s^2", "ay": "m/s^2", "az": "m/s^2",
@@ -126,16 +136,53 @@ def carry_fields(model: nets.FusionModel) -> list[dict]:
              "unit": "s of GNSS speed the scale estimate rests on"}]
 
 
-def output_fields(r: int) -> list[dict]:
-    """The packed outputs' fields in order (see :class:`jaxfuse.filter.FilterOutputs`)."""
+_CEILING_UNITS = {
+    "state": "x m, y m, v m/s, psi rad: the tuned EKF's state",
+    "covariance": "its covariance, (m, m, m/s, rad) squared",
+    "rejected": "consecutive plausible fixes its gate refused, per component",
+    "noise.total": "its adaptive noise: forgetting-weighted sum of r^2 - P",
+    "noise.weight": "its adaptive noise: forgetting-weighted number of samples",
+    "noise.prior": "its adaptive noise: the fallback prior's remaining weight (epochs)",
+    "yaw_rate_bias": "rad/s, its gyro bias estimate",
+    "speed_scale": "its chassis speed scale estimate",
+    "scale_evidence_s": "s of GNSS speed its scale estimate rests on"}
+
+
+def ceiling_fields(ekf_params: ekf.EkfParams) -> list[dict]:
+    """The carry fields of the tuned EKF that caps the gain, in order, each with its
+    starting value (``initial``, flat) or, for its state, ``from_initial_state``."""
+    start = ekf.init_carry(ekf_params, jnp.zeros(schema.STATE_DIM))
+    fields = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(start)[0]:
+        name = jax.tree_util.keystr(path)[1:]  # ".noise.total" -> "noise.total"
+        field = {"name": f"ceiling.{name}", "shape": list(np.shape(leaf)),
+                 "unit": _CEILING_UNITS[name]}
+        if name == "state":
+            field["from_initial_state"] = True
+        else:
+            field["initial"] = np.asarray(leaf, np.float64).ravel().tolist()
+        fields.append(field)
+    return fields
+
+
+def output_fields(r: int, capped: bool = False) -> list[dict]:
+    """The packed outputs' fields in order (see :class:`jaxfuse.filter.FilterOutputs`);
+    ``capped``: with the tuned EKF's weight on the fix, the gain's cap."""
     state = "x m, y m, v m/s, psi rad"
-    return [{"name": "predicted", "shape": [r, schema.STATE_DIM],
-             "unit": f"{state}: the state after each prediction step"},
-            {"name": "updated", "shape": [schema.STATE_DIM], "unit": f"{state}: after the update"},
-            {"name": "validity_logits", "shape": [3], "unit": "logits (position, speed, heading)"},
-            {"name": "gain", "shape": [schema.STATE_DIM], "unit": "in [0, 1]; 0 unmeasured"},
-            {"name": "measurement", "shape": [schema.STATE_DIM],
-             "unit": f"{state}: z of the update; NaN unmeasured"}]
+    fields = [{"name": "predicted", "shape": [r, schema.STATE_DIM],
+               "unit": f"{state}: the state after each prediction step"},
+              {"name": "updated", "shape": [schema.STATE_DIM],
+               "unit": f"{state}: after the update"},
+              {"name": "validity_logits", "shape": [3],
+               "unit": "logits (position, speed, heading)"},
+              {"name": "gain", "shape": [schema.STATE_DIM], "unit": "in [0, 1]; 0 unmeasured"},
+              {"name": "measurement", "shape": [schema.STATE_DIM],
+               "unit": f"{state}: z of the update; NaN unmeasured"}]
+    if capped:
+        fields.append({"name": "gain_ceiling", "shape": [],
+                       "unit": "in [0, 1]: the tuned EKF's weight on this epoch's position "
+                               "fix, the most gain x and y may take; 0 where it refused it"})
+    return fields
 
 
 def _with_offsets(fields: list[dict]) -> tuple[list[dict], int]:
@@ -173,6 +220,35 @@ def unpack_carry(model: nets.FusionModel, vector: chex.Array) -> jf.FilterCarry:
                           bias, age, scale, evidence)
 
 
+def pack_capped_carry(carry: jf.FilterCarry, ceiling: ekf.EkfCarry) -> chex.Array:
+    """The filter's carry and its ceiling EKF's as the flat array a capped export carries."""
+    return jnp.concatenate([pack_carry(carry), _flatten(jax.tree.leaves(ceiling))])
+
+
+class CeilingLayout(NamedTuple):
+    """Where a capped export's carry holds its ceiling EKF's: the fields (with offsets
+    past the filter's own) and the :class:`jaxfuse.baselines.ekf.EkfCarry` tree."""
+
+    fields: list[dict]
+    treedef: Any
+
+
+def ceiling_layout(model: nets.FusionModel, ekf_params: ekf.EkfParams) -> CeilingLayout:
+    """The layout, from concrete ``ekf_params`` (outside any trace: the starting values
+    are read off :func:`jaxfuse.baselines.ekf.init_carry`)."""
+    ceiling = ceiling_fields(ekf_params)
+    fields, _ = _with_offsets(carry_fields(model) + ceiling)
+    treedef = jax.tree.structure(ekf.init_carry(ekf_params, jnp.zeros(schema.STATE_DIM)))
+    return CeilingLayout(fields[len(fields) - len(ceiling):], treedef)
+
+
+def unpack_capped_carry(model: nets.FusionModel, layout: CeilingLayout,
+                        vector: chex.Array) -> tuple[jf.FilterCarry, ekf.EkfCarry]:
+    """The inverse of :func:`pack_capped_carry`."""
+    return (unpack_carry(model, vector),
+            jax.tree.unflatten(layout.treedef, _split(vector, layout.fields)))
+
+
 def pack_cycles(cycles: schema.Cycles) -> tuple[chex.Array, chex.Array]:
     """Frames ``[..., R, 17]`` and epochs ``[..., 13]`` of cycles (or of one cycle)."""
     f, g = cycles.frames, cycles.gnss
@@ -194,26 +270,46 @@ def unpack_cycles(frames: chex.Array, gnss: chex.Array) -> schema.Cycles:
     return schema.Cycles(schema.SensorFrames(imu, chassis, frames[..., -1]), epochs)
 
 
-def pack_outputs(outputs: jf.FilterOutputs, lead: tuple[int, ...] = ()) -> chex.Array:
-    return _flatten(list(outputs), lead)
+def pack_outputs(outputs: jf.FilterOutputs, lead: tuple[int, ...] = (),
+                 gain_ceiling: chex.Array | None = None) -> chex.Array:
+    extra = [] if gain_ceiling is None else [gain_ceiling]
+    return _flatten([*outputs, *extra], lead)
 
 
-def packed_functions(model: nets.FusionModel, params: chex.ArrayTree):
+def packed_functions(model: nets.FusionModel, params: chex.ArrayTree,
+                     ekf_params: ekf.EkfParams | None = None):
     """``step(carry [C], frames [R, 17], gnss [13]) -> (carry, outputs [W])`` and
     ``scan(carry, frames [N, R, 17], gnss [N, 13]) -> (carry, outputs [N, W])``, with
-    ``params`` closed over (they become constants of the exported program)."""
+    ``params`` closed over (they become constants of the exported program); with
+    ``ekf_params``, the tuned EKF's weight on each fix caps the position gain."""
     params = jax.tree.map(jnp.asarray, params)
+    if ekf_params is not None:
+        ekf_params = jax.tree.map(jnp.asarray, ekf_params)
+        layout = ceiling_layout(model, ekf_params)
 
     def step(carry, frames, gnss):
         cycle = unpack_cycles(frames, gnss)
-        carry, out = jf.cycle(model, params, unpack_carry(model, carry),
-                              jf.CycleInputs(cycle.frames, cycle.gnss))
-        return pack_carry(carry), pack_outputs(out)
+        inputs = jf.CycleInputs(cycle.frames, cycle.gnss)
+        if ekf_params is None:
+            carry, out = jf.cycle(model, params, unpack_carry(model, carry), inputs)
+            return pack_carry(carry), pack_outputs(out)
+        carry, bound = unpack_capped_carry(model, layout, carry)
+        bound, bound_out = ekf.cycle(ekf_params, bound, cycle)
+        carry, out = jf.cycle(model, params, carry, inputs,
+                              gain_ceiling=bound_out.position_gain)
+        return (pack_capped_carry(carry, bound),
+                pack_outputs(out, gain_ceiling=bound_out.position_gain))
 
     def scan(carry, frames, gnss):
-        carry, out = jf.run(model, params, unpack_carry(model, carry),
-                            unpack_cycles(frames, gnss))
-        return pack_carry(carry), pack_outputs(out, (frames.shape[0],))
+        cycles, lead = unpack_cycles(frames, gnss), (frames.shape[0],)
+        if ekf_params is None:
+            carry, out = jf.run(model, params, unpack_carry(model, carry), cycles)
+            return pack_carry(carry), pack_outputs(out, lead)
+        carry, bound = unpack_capped_carry(model, layout, carry)
+        bound, bound_out = ekf.run(ekf_params, bound, cycles)
+        carry, out = jf.run(model, params, carry, cycles, gain_ceiling=bound_out.position_gain)
+        return (pack_capped_carry(carry, bound),
+                pack_outputs(out, lead, bound_out.position_gain))
 
     return step, scan
 
@@ -230,10 +326,13 @@ def _trained_latency_range() -> list[float]:
 
 
 def spec_of(model: nets.FusionModel, model_config: ml_collections.ConfigDict, r: int,
-            scan_cycles: int, platforms, source: dict) -> dict:
+            scan_cycles: int, platforms, source: dict,
+            ekf_params: ekf.EkfParams | None = None) -> dict:
     """What ``filter.json`` holds, before the artifacts' digests."""
-    carry, carry_size = _with_offsets(carry_fields(model))
-    outputs, output_size = _with_offsets(output_fields(r))
+    capped = ekf_params is not None
+    carry, carry_size = _with_offsets(
+        carry_fields(model) + (ceiling_fields(ekf_params) if capped else []))
+    outputs, output_size = _with_offsets(output_fields(r, capped))
     frames, gnss = frame_channels(), gnss_channels()
     f32 = "float32"
     arrays = {
@@ -262,6 +361,8 @@ def spec_of(model: nets.FusionModel, model_config: ml_collections.ConfigDict, r:
             "trained": _trained_latency_range(),
         },
         "update_rate_hz_at_100hz_frames": 100.0 / r,
+        "gain_ceiling": ("the tuned EKF's weight on each position fix (carry fields "
+                         "ceiling.*, output gain_ceiling)" if capped else None),
         "model_config": json.loads(json.dumps(model_config.to_dict())),
         "platforms": list(platforms),
         "jax_version": jax.__version__,
@@ -271,7 +372,8 @@ def spec_of(model: nets.FusionModel, model_config: ml_collections.ConfigDict, r:
 
 def export(model: nets.FusionModel, params: chex.ArrayTree,
            model_config: ml_collections.ConfigDict, out_dir: str | Path, r: int = 20,
-           scan_cycles: int = 100, platforms=("cpu",), source: dict | None = None) -> Path:
+           scan_cycles: int = 100, platforms=("cpu",), source: dict | None = None,
+           ekf_params: ekf.EkfParams | None = None) -> Path:
     """Export the streaming step and the scan of ``model`` with ``params`` into ``out_dir``.
 
     Args:
@@ -281,6 +383,8 @@ def export(model: nets.FusionModel, params: chex.ArrayTree,
       r: predictions per GNSS update; scan_cycles: the scan's N.
       platforms: what the artifacts run on.
       source: where the weights came from (recorded).
+      ekf_params: the tuned EKF whose weight on each fix caps the position gain, run in
+        the same program; None for FusionNet's gains alone.
 
     Returns:
       ``out_dir``.
@@ -289,8 +393,8 @@ def export(model: nets.FusionModel, params: chex.ArrayTree,
         raise ValueError(f"r and scan_cycles: expected >= 1, got {r} and {scan_cycles}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    spec = spec_of(model, model_config, r, scan_cycles, platforms, source or {})
-    step, scan = packed_functions(model, params)
+    spec = spec_of(model, model_config, r, scan_cycles, platforms, source or {}, ekf_params)
+    step, scan = packed_functions(model, params, ekf_params)
     for name, fn in (("step", step), ("scan", scan)):
         shapes = spec["functions"][name]["inputs"].values()
         args = [jax.ShapeDtypeStruct(tuple(s), jnp.float32) for s in shapes]
@@ -333,14 +437,19 @@ def main(argv):
         model = model.clone(feature_dtype=cli.FEATURE_DTYPE.value)
         config = ml_collections.ConfigDict(config.to_dict()
                                            | {"feature_dtype": model.feature_dtype})
+    ekf_params = None
+    if cli.EKF_PARAMS.value is not None:
+        ekf_params = ekf.load_params(cli.EKF_PARAMS.value)
+        source["gain_ceiling_ekf"] = str(Path(cli.EKF_PARAMS.value).absolute())
     out = export(model, params, config, cli.OUT.value, _R.value, _SCAN_CYCLES.value,
-                 tuple(_PLATFORMS.value), source)
+                 tuple(_PLATFORMS.value), source, ekf_params)
     spec = json.loads((out / SPEC_FILE).read_text())
     print(f"exported to {out}: R = {spec['predictions_per_update']}, scan of "
           f"{spec['scan_cycles']} cycles, platforms {spec['platforms']}; "
           f"carry [{spec['arrays']['carry']['shape'][0]}], frames "
           f"{spec['arrays']['frames']['shape']}, gnss {spec['arrays']['gnss']['shape']}, "
-          f"outputs [{spec['arrays']['outputs']['shape'][0]}]")
+          f"outputs [{spec['arrays']['outputs']['shape'][0]}]"
+          + ("; position gain capped by the tuned EKF's" if ekf_params is not None else ""))
 
 
 if __name__ == "__main__":

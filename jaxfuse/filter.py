@@ -323,6 +323,12 @@ def input_features(
     return InputFeatures(delta_u, windows, projected, encoding)
 
 
+def _check_ceiling(gain_ceiling: chex.Array | None, num_cycles: int):
+    if gain_ceiling is not None and np.shape(gain_ceiling) != (num_cycles,):
+        raise ValueError(f"gain_ceiling: expected shape [{num_cycles}] (one gain per cycle), "
+                         f"got {list(np.shape(gain_ceiling))}")
+
+
 def _update(
     model: FusionModel,
     params: chex.ArrayTree,
@@ -514,9 +520,7 @@ def run(
             if got != shape:
                 raise ValueError(f"motion.{name}: expected shape {list(shape)} (MotionNet on "
                                  f"the cycles' frames), got {list(got)}")
-    if gain_ceiling is not None and np.shape(gain_ceiling) != (num_cycles,):
-        raise ValueError(f"gain_ceiling: expected shape [{num_cycles}] (one gain per cycle), "
-                         f"got {list(np.shape(gain_ceiling))}")
+    _check_ceiling(gain_ceiling, num_cycles)
     if num_cycles <= block_cycles:
         return _run_block(model, params, carry, cycles, dropout_rng, motion, gain_ceiling)
     num_blocks, remainder = divmod(num_cycles, block_cycles)
@@ -632,6 +636,7 @@ def run_chunked(
     carry: FilterCarry,
     cycles: schema.Cycles,
     chunk_cycles: int = 500,
+    gain_ceiling: chex.Array | None = None,
 ) -> tuple[FilterCarry, FilterOutputs]:
     """:func:`run` over a long drive in chunks, each in coordinates centred on its start.
 
@@ -645,6 +650,7 @@ def run_chunked(
       carry: the starting carry (absolute coordinates, one vehicle).
       cycles: frames ``[N, R, ...]`` and epochs ``[N]`` of one vehicle (numpy or jax).
       chunk_cycles: cycles per jitted call (500 at R = 20 is 100 s of driving).
+      gain_ceiling: ``[N]`` or None, as for :func:`run` (a weight, so no chunk shifts it).
 
     Returns:
       (the final carry in absolute coordinates, :class:`FilterOutputs` as numpy arrays
@@ -653,6 +659,7 @@ def run_chunked(
     if chunk_cycles < 1:
         raise ValueError(f"chunk_cycles: expected >= 1, got {chunk_cycles}")
     num_cycles, _ = schema.check_cycles(cycles)
+    _check_ceiling(gain_ceiling, num_cycles)
     run_fn = make_run(model)
     origin = np.asarray(carry.state[:2], np.float64)
     carry = shift_origin(carry, origin)
@@ -662,7 +669,8 @@ def run_chunked(
         z = np.array(chunk.gnss.z, np.float64)
         z[..., :2] -= origin
         chunk = chunk._replace(gnss=chunk.gnss._replace(z=z.astype(np.float32)))
-        carry, out = run_fn(params, carry, chunk)
+        ceiling = None if gain_ceiling is None else gain_ceiling[start : start + chunk_cycles]
+        carry, out = run_fn(params, carry, chunk, ceiling)
         out = jax.tree.map(np.asarray, out)
         predicted = out.predicted.astype(np.float64)
         predicted[..., :2] += origin

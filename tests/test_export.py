@@ -15,8 +15,9 @@ import pytest
 from absl import flags
 
 from conftest import synthetic_drive, tiny_model_config
-from jaxfuse import deploy, export, pretrained, schema
+from jaxfuse import deploy, evaluate, export, pretrained, schema
 from jaxfuse import filter as jf
+from jaxfuse.baselines import ekf
 
 REPO = Path(__file__).resolve().parents[1]
 SCAN_CYCLES = 4
@@ -86,6 +87,45 @@ def test_exported_scan_and_run_equal_the_in_process_run(model, params, drive, ex
                                **TOLERANCE)
 
 
+def test_an_export_capped_by_the_tuned_ekf_runs_the_filter_as_evaluation_does(
+        model, params, drive, packed, tmp_path):
+    """With the tuned EKF's parameters the export runs that EKF in the same program and
+    caps the position gain by its weight on each fix: evaluation's capped filter
+    (``evaluate.learned_method``), its carry starting as ``ekf.init_carry`` does."""
+    tuned = ekf.tuned_initial_params()
+    directory = export.export(model, params, tiny_model_config(), tmp_path, r=20,
+                              scan_cycles=SCAN_CYCLES, ekf_params=tuned)
+    capped = deploy.load(directory, functions=("scan",))  # one compile: the scan
+    assert capped.spec["gain_ceiling"] and capped.spec["version"] == export.VERSION
+    cycles = jax.tree.map(lambda a: a[:SCAN_CYCLES], schema.drive_cycles(drive))
+    method = evaluate.learned_method(model, params, gain_ceiling=tuned)
+    _, out = jax.jit(method.run)(params, method.init_carry(params, drive.initial_state),
+                                 cycles)
+    bound_carry, bound = ekf.run(tuned, ekf.init_carry(tuned, drive.initial_state), cycles)
+    start = capped.init_carry(drive.initial_state)
+    ceiling_start = {k: v for k, v in capped.unpack_carry(start).items()
+                     if k.startswith("ceiling.")}
+    assert list(ceiling_start) == [f"ceiling.{k}" for k in (
+        "state", "covariance", "rejected", "noise.total", "noise.weight", "noise.prior",
+        "yaw_rate_bias", "speed_scale", "scale_evidence_s")]
+    for got, want in zip(ceiling_start.values(), jax.tree.leaves(
+            ekf.init_carry(tuned, drive.initial_state)), strict=True):
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+    carry, scanned = capped.scan(start, packed[0][:SCAN_CYCLES], packed[1][:SCAN_CYCLES])
+    _assert_outputs_equal(capped, scanned, out)
+    got = capped.unpack_outputs(scanned)
+    np.testing.assert_allclose(got["gain_ceiling"], bound.position_gain, atol=1e-6)
+    assert (np.asarray(out.gain)[:, 0] < 0.2).any()  # the cap binds (FusionNet's: 0.27)
+    np.testing.assert_allclose(capped.unpack_carry(carry)["ceiling.covariance"],
+                               bound_carry.covariance, rtol=1e-5, atol=1e-7)
+    wider = capped.unpack_carry(capped.init_carry(drive.initial_state,
+                                                  ceiling_initial_std=[2.0, 2.0, 0.5, 0.1]))
+    np.testing.assert_allclose(np.diag(wider["ceiling.covariance"]), [4.0, 4.0, 0.25, 0.01],
+                               rtol=1e-6)
+    with pytest.raises(ValueError, match="ceiling_initial_std: expected 4 positive"):
+        capped.init_carry(drive.initial_state, ceiling_initial_std=[2.0, 2.0])
+
+
 def test_exported_carry_says_how_old_its_start_is_its_gyro_bias_and_speed_scale(
         model, exported, drive):
     start = dict(unaided_s=120.0, yaw_rate_bias=0.003, bias_age_s=300.0, speed_scale=1.02,
@@ -101,6 +141,8 @@ def test_exported_carry_says_how_old_its_start_is_its_gyro_bias_and_speed_scale(
     assert named["scale_evidence_s"] == pytest.approx(45.0)
     # Unsaid, the scale is unknown: 1, not the zeros the rest of the carry starts with.
     assert exported.unpack_carry(exported.init_carry(drive.initial_state))["speed_scale"] == 1.0
+    with pytest.raises(ValueError, match="ceiling_initial_std: this export has no gain"):
+        exported.init_carry(drive.initial_state, ceiling_initial_std=[2.0, 2.0, 0.5, 0.1])
     for bad in (dict(speed_scale=0.0), dict(speed_scale=1.5), dict(scale_evidence_s=-1.0)):
         with pytest.raises(ValueError, match=f"{next(iter(bad))}: .* outside"):
             exported.init_carry(drive.initial_state, **bad)

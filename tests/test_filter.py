@@ -494,6 +494,9 @@ def test_a_gain_ceiling_caps_the_position_gains_alone(model, params, drive):
         streamed, out = step(params, streamed, jf.CycleInputs(
             *jax.tree.map(lambda a, k=k: a[k], (cycles.frames, cycles.gnss))), ceiling[k])
         np.testing.assert_allclose(out.updated, capped.updated[k], atol=1e-4)
+    # In chunks (one shape: n = 10), each chunk with its own cycles' ceiling: the same.
+    _, chunked = jf.run_chunked(model, params, carry, cycles, n // 2, gain_ceiling=ceiling)
+    np.testing.assert_allclose(chunked.updated, capped.updated, atol=1e-4)
     # FusionNet's clock runs on its own gains, as trained, not on the capped ones.
     upto = int(np.argmax(np.asarray(drive.gnss.available))) + 1  # to the first fix
     first = jax.tree.map(lambda a: a[:upto], cycles)
@@ -501,6 +504,7 @@ def test_a_gain_ceiling_caps_the_position_gains_alone(model, params, drive):
     capped_carry, _ = jf.run(model, params, carry, first, gain_ceiling=jnp.zeros(upto))
     assert not np.allclose(capped_carry.state, free_carry.state)
     np.testing.assert_allclose(capped_carry.unaided_s, free_carry.unaided_s, rtol=1e-6)
-    with pytest.raises(ValueError, match=rf"gain_ceiling: expected shape \[{n}\]"):
-        jf.run(model, params, carry, cycles, gain_ceiling=jnp.ones(n + 1))
+    for run_drive in (jf.run, jf.run_chunked):
+        with pytest.raises(ValueError, match=rf"gain_ceiling: expected shape \[{n}\]"):
+            run_drive(model, params, carry, cycles, gain_ceiling=jnp.ones(n + 1))
 
