@@ -204,9 +204,14 @@ def test_inflation_and_floor_follow_the_solution_type():
     )
 
 
+# The fits of two tests share these settings and shapes (8 drives of 50 cycles), so their
+# compiled step is one program: the second finds it in the persistent compilation cache.
+_FIT_SETTINGS = fit_ekf.FitSettings(steps=20, batch_size=8, learning_rate=0.1)
+
+
 def test_fit_reduces_the_loss_and_is_reproducible():
-    drive = synthetic_drive(25, seed=7, batch=8)
-    settings = fit_ekf.FitSettings(steps=12, batch_size=4, learning_rate=0.05)
+    drive = synthetic_drive(50, seed=7, batch=8)
+    settings = _FIT_SETTINGS
     loss_config = default.get_loss_config()
     fitted, history = fit_ekf.fit([drive], loss_config, settings, log_every=4)
     again, _ = fit_ekf.fit([drive], loss_config, settings, log_every=4)
@@ -392,9 +397,10 @@ def test_fallback_std_and_unknown_type_are_fitted_for_receivers_reporting_no_std
         solution_type=np.full(nan.shape, int(schema.SolutionType.UNKNOWN), np.int32)))
     mixed = schema.stack_drives([jax.tree.map(lambda a, i=i: a[i], d)
                                  for d in (reporting, logger) for i in range(4)])
-    start = ekf.tuned_initial_params()._replace(log_fallback_std=jnp.log(jnp.full(4, 20.0)))
-    settings = fit_ekf.FitSettings(steps=20, batch_size=8, learning_rate=0.1)
-    fitted, _ = fit_ekf.fit([mixed], default.get_loss_config(), settings, initial=start,
+    # float32, not a weak-typed jnp value: that would make the fit's step another program.
+    start = ekf.tuned_initial_params()._replace(
+        log_fallback_std=np.log(np.full(4, 20.0, np.float32)))
+    fitted, _ = fit_ekf.fit([mixed], default.get_loss_config(), _FIT_SETTINGS, initial=start,
                             log_every=10)
     # Adam moves exactly the entries whose gradient was ever non-zero.
     assert np.all(np.asarray(fitted.log_fallback_std[:2]) != np.asarray(start.log_fallback_std[:2]))

@@ -13,6 +13,9 @@ from jaxfuse.sim.config import get_data_config
 
 HOURS = 2.0
 OFFSET = np.array([120e3, -90e3])  # m: the drive happens 150 km from its ENU origin
+# One worker for the module: its fixtures (a two-hour drive simulated, then run three
+# ways) take 24 s, which each worker would otherwise spend again.
+pytestmark = pytest.mark.xdist_group("long_drive")
 
 
 @pytest.fixture(scope="module")
