@@ -282,3 +282,28 @@ def test_export_command_on_the_shipped_weights(tmp_path, feature_dtype):
         steps.append(out)
     _, packed_out = f.run(f.init_carry(drive.initial_state), frames, gnss)
     _assert_outputs_equal(f, packed_out, jax.tree.map(lambda *a: jnp.stack(a), *steps))
+
+
+def test_export_command_with_ekf_params_records_the_ceiling(tmp_path):
+    """``--ekf_params`` on the command line: filter.json names the EKF it caps by and
+    holds its starting carry (artifacts not compiled here: the capped test above runs
+    one)."""
+    from jaxfuse.export import main
+
+    tuned = ekf.tuned_initial_params()
+    ekf.save_params(tuned, tmp_path / "ekf.json")
+    flags.FLAGS.unparse_flags()
+    try:
+        flags.FLAGS(["prog", "--pretrained=default", f"--out={tmp_path / 'out'}",
+                     "--export_scan_cycles=2", f"--ekf_params={tmp_path / 'ekf.json'}"])
+        main([])
+    finally:
+        flags.FLAGS.unparse_flags()
+    spec = json.loads((tmp_path / "out" / export.SPEC_FILE).read_text())
+    assert spec["gain_ceiling"] and spec["source"]["gain_ceiling_ekf"].endswith("ekf.json")
+    fields = {f["name"]: f for f in spec["arrays"]["carry"]["fields"]}
+    np.testing.assert_allclose(fields["ceiling.covariance"]["initial"],
+                               np.diag(np.exp(2.0 * np.asarray(tuned.log_initial_std))).ravel(),
+                               rtol=1e-6)
+    assert fields["ceiling.state"]["from_initial_state"]
+    assert [f["name"] for f in spec["arrays"]["outputs"]["fields"]][-1] == "gain_ceiling"
