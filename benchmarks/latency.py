@@ -64,8 +64,7 @@ from jaxfuse.baselines import agrobot, ekf
 
 TORCH_AVAILABLE = common.torch_available()
 METHODS = ("ours", "ours_bf16", "ours_exported", "ours_ceiling", "ours_exported_ceiling",
-           "ekf_paper", "ekf_tuned",
-           "agrobot")
+           "ekf_paper", "ekf_tuned", "agrobot")
 
 _METHODS = flags.DEFINE_list("latency_methods", list(METHODS),
                              f"which methods to time, of {', '.join(METHODS)} (torch_ours "
