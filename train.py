@@ -51,7 +51,7 @@ def main(argv):
     if _EVALUATE.value:
         pipeline.train_and_evaluate(config, workdir)
     else:
-        training.train(config, workdir)
+        pipeline.train(config, workdir)
 
 
 if __name__ == "__main__":

@@ -115,6 +115,10 @@ def get_train_config() -> ml_collections.ConfigDict:
     # Modules left as they are (no update, no weight decay): e.g. ("motion_net",) to
     # fine-tune only the measurement side on a new receiver. (): train them all.
     t.frozen = ()
+    # Cap the learned position gain in training and validation by the tuned EKF's weight
+    # on each fix, as evaluation caps it; the EKF is fitted first, on the same data
+    # (jaxfuse.pipeline.train). Off: FusionNet's gains alone, the paper's training.
+    t.gain_ceiling = False
     return t
 
 

@@ -15,6 +15,16 @@ keeps them from collapsing early in training, and at full weight those two terms
 labels call most metre-level fixes invalid) pull the gains below what the absolute loss
 wants.
 
+Training runs under the tuned EKF's cap (``train.gain_ceiling``): the job fits the EKF
+on the same segments first, and every training and validation step caps the learned
+position gain by its weight on each fix, as evaluation and ``jaxfuse.export --ekf_params``
+run the filter. Measured on 2026-12-23 against the same fine-tune without the cap in
+training, both evaluated capped (position RMSE, m): the held-out receiver's 5 drives
+1.1925 against 1.2237 (the EKF fitted on the same logs 1.2027); the 9 city drives
+1.504 against 1.526 (their EKF 1.350); heading 0.0102 against 0.0099 rad there. Weights
+so trained lean on the cap (FusionNet's gains alone: 1.567 and 4.454 m on those drives),
+so export them with ``--ekf_params WORKDIR/baselines/ekf_tuned.json``.
+
 MotionNet is left as the simulator trained it (``train.frozen``): the simulator already
 varies the car (wheelbase, steering ratio, speed scale, IMU biases, scale factors and
 mounting) per route. For a car far outside that variety, train it too:
@@ -50,6 +60,7 @@ def get_config():
     t.long_epochs = 8
     t.checkpoint_every = 25
     t.frozen = ("motion_net",)
+    t.gain_ceiling = True
     config.logs.sim_share = 0.25
     config.loss.gain_weight = (0.0,) * 4
     config.loss.validity_weight = 0.1

@@ -43,6 +43,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -412,18 +413,36 @@ def export(model: nets.FusionModel, params: chex.ArrayTree,
 
 def load_weights(checkpoint: str | None, pretrained_name: str | None):
     """(model, params, model config, source record) from a checkpoint folder or shipped
-    weights (exactly one)."""
+    weights (exactly one); the record's ``trained_under_gain_ceiling`` says whether they
+    were trained under the tuned EKF's cap (``config.train.gain_ceiling``)."""
     if (checkpoint is None) == (pretrained_name is None):
         raise ValueError("give exactly one of --checkpoint and --pretrained")
     if pretrained_name is not None:
         model, params = pretrained.load(pretrained_name)
         config = pretrained.model_config(pretrained_name)
-        return model, params, config, {"pretrained": str(pretrained_name)}
+        capped = bool(pretrained.metadata(pretrained_name).get("gain_ceiling", False))
+        return model, params, config, {"pretrained": str(pretrained_name),
+                                       "trained_under_gain_ceiling": capped}
     from jaxfuse import training  # orbax: only for checkpoints
 
     model, params = training.restore_params(checkpoint, None, set_aside=False)
     config = training.checkpoint_model_config(checkpoint)
-    return model, params, config, {"checkpoint": str(Path(checkpoint).absolute())}
+    return model, params, config, {"checkpoint": str(Path(checkpoint).absolute()),
+                                   "trained_under_gain_ceiling":
+                                       training.trained_under_ceiling(checkpoint)}
+
+
+def uncapped_warning(source: dict, ekf_params: ekf.EkfParams | None) -> str | None:
+    """What to tell a user who exports weights trained under the tuned EKF's cap without
+    that EKF (None where there is nothing to tell): FusionNet's gains alone were never
+    trained to stand by themselves."""
+    if ekf_params is not None or not source.get("trained_under_gain_ceiling"):
+        return None
+    return ("these weights were trained under the tuned EKF's cap (config.train.gain_ceiling) "
+            "and are exported without it: FusionNet's gains alone, which training never "
+            "scored, run (1.3 to 3 times the capped error on held-out logs). Pass "
+            "--ekf_params with the EKF they were trained under "
+            "(WORKDIR/baselines/ekf_tuned.json).")
 
 
 def main(argv):
@@ -441,6 +460,9 @@ def main(argv):
     if cli.EKF_PARAMS.value is not None:
         ekf_params = ekf.load_params(cli.EKF_PARAMS.value)
         source["gain_ceiling_ekf"] = str(Path(cli.EKF_PARAMS.value).absolute())
+    warning = uncapped_warning(source, ekf_params)
+    if warning is not None:
+        warnings.warn(warning, stacklevel=1)
     out = export(model, params, config, cli.OUT.value, _R.value, _SCAN_CYCLES.value,
                  tuple(_PLATFORMS.value), source, ekf_params)
     spec = json.loads((out / SPEC_FILE).read_text())

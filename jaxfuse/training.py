@@ -47,6 +47,7 @@ from tqdm import tqdm
 
 from jaxfuse import augment, integrity, losses, nets, schema, training_data
 from jaxfuse import filter as jf
+from jaxfuse.baselines import ekf
 from jaxfuse.batching import epoch_order
 from jaxfuse.training_data import TrainingData
 
@@ -131,18 +132,56 @@ def make_optimizer(train_config: ml_collections.ConfigDict, total_steps: int):
                                  lambda params: frozen_labels(params, frozen))
 
 
+class Ceiling(NamedTuple):
+    """The tuned EKF whose position gains cap the learned filter's in training and
+    validation, as evaluation caps them (:func:`jaxfuse.evaluate.learned_method`).
+
+    Attributes:
+      ekf_params: :class:`jaxfuse.baselines.ekf.EkfParams`.
+      drift_per_s: ``[4]`` how fast a dead-reckoned start's error grows (m/s, m/s, m/s^2,
+        rad/s): the EKF starts with its fitted std, grown by this times the start's
+        ``unaided_s``, so a start that is metres off is not held there by a gain sized
+        for a known start.
+    """
+
+    ekf_params: ekf.EkfParams
+    drift_per_s: chex.Array
+
+
+def load_ceiling(config: ml_collections.ConfigDict, ekf_params_path: str | Path) -> Ceiling:
+    """:class:`Ceiling` of the tuned EKF saved at ``ekf_params_path``, a dead-reckoned
+    start's error growing as training's perturbed starts' do
+    (``config.augment.outage_error_rate``)."""
+    return Ceiling(ekf.load_params(str(ekf_params_path)),
+                   jnp.asarray(config.augment.outage_error_rate, jnp.float32))
+
+
+def ceiling_gains(ceiling: Ceiling, start_state: chex.Array, unaided_s: chex.Array,
+                  cycles: schema.Cycles) -> chex.Array:
+    """``[N]`` the position gain ceiling of one segment's cycles (``gain_ceiling`` of
+    :func:`jaxfuse.filter.run`) from ``start_state`` ``[4]`` dead-reckoned for
+    ``unaided_s`` seconds."""
+    fitted = jnp.exp(ceiling.ekf_params.log_initial_std)
+    std = jnp.hypot(fitted, ceiling.drift_per_s * unaided_s)
+    return ekf.position_gains(ceiling.ekf_params, start_state, cycles, initial_std=std)
+
+
 def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=None,
                  start_state=None, unaided_s=0.0, yaw_rate_bias=0.0, bias_age_s=0.0,
-                 motion: jf.MotionOutputs | None = None):
+                 motion: jf.MotionOutputs | None = None, ceiling: Ceiling | None = None):
     """:class:`jaxfuse.losses.LossTerms` of the filter on one segment, started from
     ``start_state`` ``[4]`` (default: the truth, ``drive.initial_state``) dead-reckoned
     for ``unaided_s`` seconds, with the gyro bias estimate ``yaw_rate_bias`` (rad/s)
     learnt for ``bias_age_s`` seconds; ``motion``: MotionNet's outputs on its frames, if
-    computed already (:func:`jaxfuse.filter.run`)."""
+    computed already (:func:`jaxfuse.filter.run`); ``ceiling``: the EKF whose position
+    gains cap the learned filter's (:class:`Ceiling`), or None for FusionNet's alone."""
     start = drive.initial_state if start_state is None else start_state
     carry = jf.init_carry(model, start, unaided_s, yaw_rate_bias, bias_age_s)
-    _, out = jf.run(model, params, carry, schema.drive_cycles(drive), dropout_rng,
-                    motion=motion)
+    cycles = schema.drive_cycles(drive)
+    gain_ceiling = (None if ceiling is None
+                    else ceiling_gains(ceiling, start, jnp.asarray(unaided_s), cycles))
+    _, out = jf.run(model, params, carry, cycles, dropout_rng, motion=motion,
+                    gain_ceiling=gain_ceiling)
     return losses.total_loss(
         out.predicted, out.updated, out.validity_logits, drive, loss_config, out.gain, start,
         out.measurement,
@@ -150,9 +189,10 @@ def segment_loss(model, params, drive: schema.Drive, loss_config, dropout_rng=No
 
 
 def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None,
-               starts: augment.Starts | None = None):
+               starts: augment.Starts | None = None, ceiling: Ceiling | None = None):
     """Mean :class:`LossTerms` over a batch of segments (leading axis); ``starts``: the
-    filters' initial states (default: the truth, just measured).
+    filters' initial states (default: the truth, just measured); ``ceiling``: as for
+    :func:`segment_loss`.
 
     MotionNet runs once over the windows of every segment (:func:`jaxfuse.filter.
     motion_outputs`), outside the vmap over segments: under two vmaps its layers' kernel
@@ -172,7 +212,7 @@ def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None
     motion = jax.tree.map(lambda a: a.reshape(size, -1, *a.shape[1:]), motion)
     terms = jax.vmap(
         lambda drive, key, start, motion: segment_loss(model, params, drive, loss_config, key,
-                                                       *start, motion=motion)
+                                                       *start, motion=motion, ceiling=ceiling)
     )(batch, keys, starts, motion)
     return jax.tree.map(jnp.mean, terms)
 
@@ -180,12 +220,13 @@ def batch_loss(model, params, batch: schema.Drive, loss_config, dropout_rng=None
 def make_train_step(model, optimizer, loss_config, seed: int,
                     augment_config: ml_collections.ConfigDict | None = None,
                     average_decay: float = 0.0):
-    """``train_step(state, batch) -> (state, LossTerms)``, jitted; dropout on, and the
-    receiver's reports randomised (:mod:`jaxfuse.augment`) unless ``augment_config`` is
-    None; the parameters' moving average decays by ``average_decay`` per step."""
+    """``train_step(state, batch, ceiling=None) -> (state, LossTerms)``, jitted; dropout
+    on, and the receiver's reports randomised (:mod:`jaxfuse.augment`) unless
+    ``augment_config`` is None; the parameters' moving average decays by
+    ``average_decay`` per step; ``ceiling``: :class:`Ceiling` or None."""
     averaging = optax.ema(average_decay)
 
-    def train_step(state: TrainState, batch: schema.Drive):
+    def train_step(state: TrainState, batch: schema.Drive, ceiling: Ceiling | None = None):
         rng = jax.random.fold_in(jax.random.key(seed), state.step)
         starts = None
         if augment_config is not None:
@@ -193,7 +234,7 @@ def make_train_step(model, optimizer, loss_config, seed: int,
             batch, starts = augment.augment_batch(batch, augment_key, augment_config)
 
         def loss_fn(params):
-            terms = batch_loss(model, params, batch, loss_config, rng, starts)
+            terms = batch_loss(model, params, batch, loss_config, rng, starts, ceiling)
             return terms.total, terms
 
         grads, terms = jax.grad(loss_fn, has_aux=True)(state.params)
@@ -206,8 +247,9 @@ def make_train_step(model, optimizer, loss_config, seed: int,
 
 
 def make_eval_loss(model, loss_config):
-    """``eval_loss(params, batch) -> LossTerms``, jitted; dropout off."""
-    return jax.jit(lambda params, batch: batch_loss(model, params, batch, loss_config))
+    """``eval_loss(params, batch, ceiling=None) -> LossTerms``, jitted; dropout off."""
+    return jax.jit(lambda params, batch, ceiling=None: batch_loss(
+        model, params, batch, loss_config, ceiling=ceiling))
 
 
 # The jitted steps of recent train() calls, by configuration: a process that trains
@@ -460,9 +502,9 @@ def _existing_checkpoint_folder(checkpoint_dir: str | Path) -> Path:
     return path
 
 
-def checkpoint_model_config(checkpoint_dir: str | Path) -> ml_collections.ConfigDict | None:
-    """The model config saved with the newest readable checkpoint in ``checkpoint_dir``
-    (None if no checkpoint carries one). Reads only.
+def _newest_meta(checkpoint_dir: str | Path, key: str):
+    """``key`` of the metadata of the newest readable checkpoint in ``checkpoint_dir``
+    that holds it, or None. Reads only.
 
     Raises:
       FileNotFoundError: ``checkpoint_dir`` is not a folder.
@@ -474,9 +516,26 @@ def checkpoint_model_config(checkpoint_dir: str | Path) -> ml_collections.Config
                     step, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
             except (OSError, ValueError, KeyError):
                 continue
-            if "model_config" in meta:
-                return nets.with_added_fields(meta["model_config"])
+            if key in meta:
+                return meta[key]
     return None
+
+
+def checkpoint_model_config(checkpoint_dir: str | Path) -> ml_collections.ConfigDict | None:
+    """The model config saved with the newest readable checkpoint in ``checkpoint_dir``
+    (None if no checkpoint carries one). Reads only.
+
+    Raises:
+      FileNotFoundError: ``checkpoint_dir`` is not a folder.
+    """
+    saved = _newest_meta(checkpoint_dir, "model_config")
+    return None if saved is None else nets.with_added_fields(saved)
+
+
+def trained_under_ceiling(checkpoint_dir: str | Path) -> bool:
+    """Whether the newest checkpoint in ``checkpoint_dir`` was trained under the tuned
+    EKF's cap (``config.train.gain_ceiling``). Reads only."""
+    return bool(_newest_meta(checkpoint_dir, "gain_ceiling"))
 
 
 def restore_params(checkpoint_dir: str | Path, config=None,
@@ -576,7 +635,8 @@ def initial_model(init: str) -> tuple[ml_collections.ConfigDict, chex.ArrayTree]
 
 
 def train(config: ml_collections.ConfigDict, workdir: str | Path, data: TrainingData | None = None,
-          stop_after: int | None = None) -> tuple[nets.FusionModel, TrainState]:
+          stop_after: int | None = None,
+          ceiling: Ceiling | None = None) -> tuple[nets.FusionModel, TrainState]:
     """Train (or resume) the learned filter; returns the model and the final state.
 
     Args:
@@ -586,6 +646,9 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
       data: training data (default :func:`jaxfuse.training_data.load`: the simulator,
         or ``config.logs.train``'s drives cached in ``WORKDIR/log_cache``).
       stop_after: stop after this global step (a resumable partial run, for tests).
+      ceiling: the tuned EKF whose position gains cap the learned filter's in every
+        training and validation step (:func:`load_ceiling`), given exactly when
+        ``config.train.gain_ceiling``; None: FusionNet's gains alone.
 
     With ``config.train.init`` the model config and the starting parameters are that
     trained model's (:func:`initial_model`); the optimiser starts afresh, and the starting
@@ -603,6 +666,9 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
         print(f"Starting from {config.train.init} (its model config).")
     data = validate_training_data(data or training_data.load(config, workdir / "log_cache"))
     tc = config.train
+    if tc.gain_ceiling and ceiling is None:
+        raise ValueError("config.train.gain_ceiling: training under the tuned EKF's cap needs "
+                         "that EKF (ceiling=); jaxfuse.pipeline.train fits it first")
     mesh = data_mesh()
     if tc.batch_size % mesh.size:
         raise ValueError(
@@ -634,6 +700,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
     state = replicate(state, mesh)
 
     validation = shard_batch(data.validation, mesh)
+    ceiling = None if ceiling is None else replicate(ceiling, mesh)
     writer = MetricsWriter(workdir)
     data_digest = data.digest
     end = total_steps if stop_after is None else min(stop_after, total_steps)
@@ -641,12 +708,13 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
 
     def meta_of(step: int, plan: Plan) -> dict:
         return {"step": step, "stage": plan.stage, "epoch": plan.epoch,
-                "model_config": _plain(config.model.to_dict()), "data_sha256": data_digest}
+                "model_config": _plain(config.model.to_dict()), "data_sha256": data_digest,
+                "gain_ceiling": bool(tc.gain_ceiling)}
 
     if init_params is not None and first == 0 and 0 not in best_steps:
         # The model a fine-tune starts from competes for best/ too, so a fine-tune that
         # only validates worse on the held-out drives returns what it started from.
-        val = float(eval_loss(state.params, validation).total)
+        val = float(eval_loss(state.params, validation, ceiling).total)
         _save(best, 0, state, meta_of(0, plan_of(0, stage_steps, stage_epochs)),
               metrics={"validation_loss": val})
         writer.write(0, {"validation_loss": val})
@@ -662,7 +730,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
         rows = order[plan.batch * tc.batch_size : (plan.batch + 1) * tc.batch_size]
         segments = data.stages[plan.stage]
         batch = shard_batch(segments.take(rows), mesh)
-        state, terms = train_step(state, batch)
+        state, terms = train_step(state, batch, ceiling)
         done = step + 1
         if done % tc.log_every == 0 or done == end:
             scalars = {k: float(v) for k, v in terms._asdict().items()}
@@ -678,7 +746,7 @@ def train(config: ml_collections.ConfigDict, workdir: str | Path, data: Training
             _save(latest, done, state, meta)
             # best/ holds the averaged parameters as its params: what evaluation restores.
             averaged = state._replace(params=average_params(state, tc.average_decay))
-            val = float(eval_loss(averaged.params, validation).total)
+            val = float(eval_loss(averaged.params, validation, ceiling).total)
             if done not in best_steps:
                 _save(best, done, averaged, meta, metrics={"validation_loss": val})
             writer.write(done, {"validation_loss": val})

@@ -267,7 +267,7 @@ def test_export_command_on_the_shipped_weights(tmp_path, feature_dtype):
     finally:
         flags.FLAGS.unparse_flags()
     f = deploy.load(tmp_path, functions=("step",))
-    assert f.spec["source"] == {"pretrained": "default"}
+    assert f.spec["source"] == {"pretrained": "default", "trained_under_gain_ceiling": False}
     model, params = pretrained.load()
     model = model.clone(feature_dtype=feature_dtype or "float32")
     assert f.spec["model_config"]["feature_dtype"] == model.feature_dtype
@@ -307,3 +307,12 @@ def test_export_command_with_ekf_params_records_the_ceiling(tmp_path):
                                rtol=1e-6)
     assert fields["ceiling.state"]["from_initial_state"]
     assert [f["name"] for f in spec["arrays"]["outputs"]["fields"]][-1] == "gain_ceiling"
+
+
+def test_weights_trained_under_the_ceiling_exported_without_it_get_a_warning():
+    tuned = ekf.tuned_initial_params()
+    capped = {"checkpoint": "W/best", "trained_under_gain_ceiling": True}
+    warning = export.uncapped_warning(capped, None)
+    assert "--ekf_params" in warning and "gain_ceiling" in warning
+    assert export.uncapped_warning(capped, tuned) is None
+    assert export.uncapped_warning({**capped, "trained_under_gain_ceiling": False}, None) is None

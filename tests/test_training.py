@@ -10,13 +10,15 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from configs import tiny
 from conftest import synthetic_drive
 from jaxfuse import filter as jf
-from jaxfuse import nets, training
+from jaxfuse import nets, pipeline, schema, training
+from jaxfuse.baselines import ekf
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -190,6 +192,75 @@ def test_batch_loss_runs_motion_net_once_over_the_batch_as_each_segment_would():
                                    err_msg=name)
     for a, b in zip(jax.tree.leaves(expected_grad), jax.tree.leaves(grad), strict=True):
         np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6 * float(np.max(np.abs(a))))
+
+
+def test_a_ceiling_in_training_caps_the_filter_as_evaluation_does(model, params):
+    """Under :class:`training.Ceiling` a known start's cap is the tuned EKF's position
+    gains from that start (what evaluation caps with), a start dead-reckoned for a minute
+    is capped less at first, and the capped loss is another loss with a finite gradient."""
+    batch = jax.tree.map(jnp.asarray, synthetic_drive(25, batch=2, seed=5))
+    tuned = ekf.tuned_initial_params()
+    ceiling = training.Ceiling(tuned, jnp.float32([0.3, 0.3, 0.0, 0.0015]))
+    one = jax.tree.map(lambda a: a[0], batch)
+    cycles = schema.drive_cycles(one)
+    loss_config = tiny.get_config().loss
+
+    def total(params, ceiling):
+        return training.batch_loss(model, params, batch, loss_config, ceiling=ceiling).total
+
+    @jax.jit  # one compile for every figure of the test
+    def figures(params, ceiling):
+        caps = [training.ceiling_gains(ceiling, one.initial_state, jnp.float32(age), cycles)
+                for age in (0.0, 60.0)]
+        return (caps, ekf.position_gains(tuned, one.initial_state, cycles),
+                jax.value_and_grad(total)(params, ceiling), total(params, None))
+
+    (known, lost), evaluation_cap, (capped, grads), free = figures(params, ceiling)
+    np.testing.assert_allclose(known, evaluation_cap, rtol=1e-5)
+    first_fix = int(np.argmax(np.asarray(one.gnss.available)))
+    assert float(lost[first_fix]) > 2 * float(known[first_fix])
+    assert float(capped) != float(free)
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+    fusion = jax.tree.leaves(grads["params"]["fusion_net"])
+    assert any(float(jnp.max(jnp.abs(g))) > 0 for g in fusion)
+
+
+def test_gain_ceiling_without_the_ekf_is_refused_with_the_field_named(data, tmp_path):
+    config = tiny.get_config()
+    config.train.gain_ceiling = True
+    with pytest.raises(ValueError, match=r"config\.train\.gain_ceiling"):
+        training.train(config, tmp_path, data=data)
+
+
+@pytest.mark.parametrize("gain_ceiling", [False, True])
+def test_a_job_under_the_ceiling_fits_the_ekf_first_and_trains_under_it(
+        data, tmp_path, monkeypatch, gain_ceiling):
+    config = tiny.get_config()
+    config.train.gain_ceiling = gain_ceiling
+    tuned = ekf.tuned_initial_params()
+    ekf.save_params(tuned, tmp_path / "ekf.json")
+    calls = []
+
+    def prepare_baselines(config, directory, drives):
+        calls.append(("baselines", directory))
+        return tmp_path / "ekf.json", tmp_path / "agrobot"
+
+    monkeypatch.setattr(pipeline.prepare, "prepare_baselines", prepare_baselines)
+    monkeypatch.setattr(pipeline.training, "train",
+                        lambda config, workdir, data, ceiling: calls.append(("train", ceiling)))
+    assert pipeline.train(config, tmp_path, data=data) is data
+    if not gain_ceiling:
+        assert calls == [("train", None)]
+        return
+    assert [what for what, _ in calls] == ["baselines", "train"]
+    assert calls[0][1] == tmp_path / "baselines"
+    ceiling = calls[1][1]
+    np.testing.assert_array_equal(ceiling.ekf_params.log_process_std, tuned.log_process_std)
+    np.testing.assert_allclose(ceiling.drift_per_s, config.augment.outage_error_rate)
+
+
+def test_a_checkpoint_says_whether_it_was_trained_under_the_ceiling(uninterrupted):
+    assert training.trained_under_ceiling(uninterrupted[0] / "best") is False
 
 
 def _checkpoint_steps(workdir: Path) -> set[int]:

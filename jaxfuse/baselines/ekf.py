@@ -619,11 +619,15 @@ def run(
 
 
 def position_gains(params: EkfParams, initial_state: chex.Array,
-                   cycles: schema.Cycles) -> chex.Array:
+                   cycles: schema.Cycles, initial_std: chex.Array | None = None) -> chex.Array:
     """``[N]`` :attr:`EkfOutputs.position_gain` of the EKF over one vehicle's cycles from
-    ``initial_state`` ``[4]`` (:func:`init_carry`), without a gradient: the learned
+    ``initial_state`` ``[4]`` (:func:`init_carry`; ``initial_std`` ``[4]``, m, m, m/s,
+    rad: the start's std, default the fitted one), without a gradient: the learned
     filter's gain ceiling (:func:`jaxfuse.filter.run`'s ``gain_ceiling``)."""
-    _, out = run(params, init_carry(params, initial_state), cycles)
+    carry = init_carry(params, initial_state)
+    if initial_std is not None:
+        carry = carry._replace(covariance=jnp.diag(jnp.square(initial_std)))
+    _, out = run(params, carry, cycles)
     return jax.lax.stop_gradient(out.position_gain)
 
 

@@ -61,6 +61,12 @@ def model_config(name_or_dir: str | Path = "default") -> ml_collections.ConfigDi
     return nets.with_added_fields(record["model_config"])
 
 
+def metadata(name_or_dir: str | Path = "default") -> dict:
+    """What :func:`export` was given as ``metadata`` with the weights ``name`` (or
+    exported into a directory): where they were trained, and on what."""
+    return json.loads((_folder(name_or_dir) / _MODEL).read_text())["metadata"]
+
+
 def is_export(path: str | Path) -> bool:
     """Whether ``path`` names shipped weights or a folder :func:`export` wrote."""
     try:
